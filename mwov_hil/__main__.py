@@ -1,0 +1,5 @@
+import sys
+
+from mwov_hil.cli.main import main
+
+sys.exit(main())

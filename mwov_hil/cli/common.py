@@ -1,0 +1,69 @@
+"""Shared CLI plumbing: one-line errors with exit code 2, a progress bar, list parsing."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """Bad input: printed as one line `mwov-hil <cmd>: error: <message>`, exit code 2."""
+
+    def __init__(self, message: str, code: int = EXIT_USAGE) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def split_list(value: str, what: str) -> list[str]:
+    items = [v.strip() for v in value.split(",") if v.strip()]
+    if not items:
+        raise CliError(f"empty {what} list")
+    return items
+
+
+class Progress:
+    """A single-line progress bar on stderr that only appears once work has taken over `delay_s`.
+
+    Silent when stderr is not a terminal unless `force` is set, so logs and CI output stay clean.
+    """
+
+    def __init__(self, total: float, label: str = "", delay_s: float = 1.0, stream: TextIO | None = None,
+                 force: bool = False) -> None:
+        self.total = max(float(total), 1e-12)
+        self.label = label
+        self.stream = stream or sys.stderr
+        self.enabled = force or self.stream.isatty()
+        self.t0 = time.monotonic()
+        self.delay = delay_s
+        self.done = 0.0
+        self._last = 0.0
+        self._shown = False
+
+    def advance(self, amount: float = 1.0, label: str | None = None) -> None:
+        self.update(self.done + amount, label)
+
+    def update(self, done: float, label: str | None = None) -> None:
+        self.done = done
+        if label is not None:
+            self.label = label
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if now - self.t0 < self.delay or (now - self._last < 0.1 and done < self.total):
+            return
+        self._last = now
+        self._shown = True
+        frac = min(done / self.total, 1.0)
+        el = now - self.t0
+        eta = el / frac - el if frac > 0 else 0.0
+        bar = "#" * int(frac * 30)
+        self.stream.write(f"\r[{bar:<30}] {frac * 100:5.1f}%  {el:5.1f}s elapsed, {eta:5.1f}s left  {self.label[:40]:<40}")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self._shown:
+            self.stream.write("\n")
+            self.stream.flush()

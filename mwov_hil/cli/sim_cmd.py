@@ -1,0 +1,132 @@
+"""`mwov-hil sim`: the offline simulation study of section 5, with metric table, JSON and figures."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from mwov_hil.analysis.metrics import format_table
+from mwov_hil.cli.common import CliError, Progress, split_list
+from mwov_hil.control import CONTROLLERS
+from mwov_hil.model.inertia import INERTIA_FORMS
+from mwov_hil.model.plant import PLANT_KINDS
+from mwov_hil.scenarios import BUILTIN, Scenario, ScenarioError, load_scenario
+
+DEFAULT_CONTROLLERS = "pid,smc,nnasmc,nnasmc-robust"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim",
+        help="offline simulation (no CAN): metric table, --json, --plot",
+        description="Run the paper's simulation study: every scenario x plant x controller at the control "
+        "rate with an RK4 plant, and print tracking metrics.",
+    )
+    p.add_argument("-s", "--scenario", default="case1",
+                   help=f"comma-separated built-in names ({', '.join(BUILTIN)}) or TOML files (default case1)")
+    p.add_argument("-C", "--controller", default=DEFAULT_CONTROLLERS,
+                   help=f"comma-separated controllers ({', '.join(CONTROLLERS)}); default {DEFAULT_CONTROLLERS}")
+    p.add_argument("-p", "--plant", default=None,
+                   help=f"comma-separated plants ({', '.join(PLANT_KINDS)}); default: the scenario's own (paper)")
+    p.add_argument("--inertia", choices=INERTIA_FORMS, default=None,
+                   help="inertia matrix for plant and controller model: derived (default) or printed M0")
+    p.add_argument("--rate", type=float, default=None, help="control rate in Hz (default: the scenario's, 1000)")
+    p.add_argument("--duration", type=float, default=None, help="run length in s (default: the scenario's)")
+    p.add_argument("--substeps", type=int, default=None, help="RK4 substeps per control period (default 1)")
+    p.add_argument("--json", action="store_true", help="print a JSON list, one object per run, instead of the table")
+    p.add_argument("--plot", metavar="DIR", type=Path, default=None, help="write figures (PNG) into DIR")
+    p.set_defaults(run=run)
+
+
+def _scenarios(args: argparse.Namespace) -> list[Scenario]:
+    out = []
+    for name in split_list(args.scenario, "scenario"):
+        try:
+            sc = load_scenario(name)
+        except ScenarioError as e:
+            raise CliError(str(e)) from None
+        changes = {}
+        if args.rate is not None:
+            if not args.rate > 0:
+                raise CliError(f"--rate must be > 0 Hz, got {args.rate}")
+            changes["rate_hz"] = args.rate
+        if args.duration is not None:
+            if not args.duration > 0:
+                raise CliError(f"--duration must be > 0 s, got {args.duration}")
+            changes["duration_s"] = args.duration
+        plant_changes = {}
+        if args.inertia is not None:
+            plant_changes["inertia_form"] = args.inertia
+        if args.substeps is not None:
+            if args.substeps < 1:
+                raise CliError(f"--substeps must be >= 1, got {args.substeps}")
+            plant_changes["substeps"] = args.substeps
+        if plant_changes:
+            changes["plant"] = dataclasses.replace(sc.plant, **plant_changes)
+        out.append(dataclasses.replace(sc, **changes))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from mwov_hil.sim import simulate
+
+    scenarios = _scenarios(args)
+    controllers = split_list(args.controller, "controller")
+    for c in controllers:
+        if c not in CONTROLLERS:
+            raise CliError(f"unknown controller {c!r}; choose from {', '.join(CONTROLLERS)}")
+    plants = split_list(args.plant, "plant") if args.plant else [None]
+    for p in plants:
+        if p is not None and p not in PLANT_KINDS:
+            raise CliError(f"unknown plant {p!r}; choose from {', '.join(PLANT_KINDS)}")
+    jobs = [(sc if p is None else sc.with_plant(p), c) for sc in scenarios for p in plants for c in controllers]
+    total_steps = sum(sc.steps for sc, _ in jobs)
+    bar = Progress(total_steps, delay_s=1.0)
+    rows, results = [], []
+    done = 0
+    t0 = time.perf_counter()
+    for sc, c in jobs:
+        label = f"{sc.name}/{sc.plant.kind}/{c}"
+        res = simulate(sc, c, progress=lambda k, n, base=done, label=label: bar.update(base + k, label))
+        done += sc.steps
+        rows.append({"scenario": sc.name, "plant": sc.plant.kind, "controller": c, **res.metrics})
+        results.append(res)
+    bar.close()
+    wall = time.perf_counter() - t0
+    if args.json:
+        json.dump(rows, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        print(format_table(rows))
+        print(f"\n{len(jobs)} run(s), {total_steps / 1000:.0f} k control steps in {wall:.1f} s. "
+              "Errors: reference minus true pose; RMSE/max over t >= 2 s ('all': whole run); "
+              "chatter = mean |du| per step (N m); NN act = share of steps with a basis function > 0.01.")
+    if args.plot is not None:
+        _plot(results, args.plot)
+    return 0
+
+
+def _plot(results, out_dir: Path) -> None:
+    from mwov_hil.analysis.plots import PlotData, write_figures
+
+    groups: dict[tuple[str, str], list] = {}
+    for r in results:
+        groups.setdefault((r.scenario.name, r.scenario.plant.kind), []).append(r)
+    written = []
+    for (scn, plant), rs in groups.items():
+        runs = [
+            (r.controller, PlotData(
+                t=r.col("t"), ref=r.block("ref", 3), pose=r.block("true", 3), wheel=r.block("w", 4),
+                wheel_ref=r.block("wd", 4), torque=r.block("u", 4),
+                s=r.block("s", 4) if r.has_nn else None, w_norm=r.col("w_norm") if r.has_nn else None))
+            for r in rs
+        ]
+        try:
+            written += write_figures(runs, out_dir, f"{scn}_{plant}", f"{scn} ({plant} plant)")
+        except OSError as e:
+            raise CliError(f"cannot write figures to {out_dir}: {e.strerror}") from None
+    print(f"wrote {len(written)} figure(s) to {out_dir}/", file=sys.stderr)

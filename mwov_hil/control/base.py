@@ -1,0 +1,68 @@
+"""The inner-loop controller interface (one small base class, many interchangeable controllers).
+
+An inner controller maps wheel states and wheel references to wheel torques. It sees numbers only:
+no frames, sockets, clocks or files, so the offline simulation, the HIL node and a replay run the same
+object. Vectors are 4-element sequences of floats in wheel order of eq (1).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Sequence
+
+import numpy as np
+
+from mwov_hil.model.inertia import inertia_matrix
+from mwov_hil.model.params import VehicleParams
+
+Vec4 = Sequence[float]
+
+
+def as_rows(m: np.ndarray) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(v) for v in row) for row in m)
+
+
+def matvec4(m: tuple[tuple[float, ...], ...], v: Vec4) -> list[float]:
+    """4x4 @ 4 on Python floats (as fast as numpy at this size, and allocation-light)."""
+    a, b, c, d = v[0], v[1], v[2], v[3]
+    return [r[0] * a + r[1] * b + r[2] * c + r[3] * d for r in m]
+
+
+class InnerController(ABC):
+    """Base class of the wheel-level (inner-loop) controllers.
+
+    After each `update`, `s` holds the sliding variable (or the tracking error combination the
+    controller uses) and `f_hat` the network output (zeros when there is none). `w_norm` (Frobenius
+    norm of the weights) and `nn_active` (any basis function > 0.01 this step) are computed on demand:
+    they are for logging and cost nothing in the control step when nobody asks.
+    """
+
+    name: str = "inner"
+    has_nn: bool = False
+
+    def __init__(self, nominal: VehicleParams, dt: float, inertia_form: str = "derived") -> None:
+        if not dt > 0:
+            raise ValueError(f"control period must be > 0, got {dt}")
+        self.p = nominal
+        self.dt = float(dt)
+        self.m0 = inertia_matrix(nominal, inertia_form)
+        self._m0 = as_rows(self.m0)
+        self.d0 = nominal.wheel_friction_nms
+        self.s = [0.0] * 4
+        self.f_hat = [0.0] * 4
+
+    def reset(self) -> None:
+        self.s = [0.0] * 4
+        self.f_hat = [0.0] * 4
+
+    @property
+    def w_norm(self) -> float:
+        return 0.0
+
+    @property
+    def nn_active(self) -> bool:
+        return False
+
+    @abstractmethod
+    def update(self, q: Vec4, qdot: Vec4, q_d: Vec4, qd_dot: Vec4, qd_ddot: Vec4) -> list[float]:
+        """Return the wheel torques (N*m) before the torque limit."""

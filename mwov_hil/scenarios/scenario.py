@@ -1,0 +1,227 @@
+"""Scenario definition and loading.
+
+A scenario is a built-in name (see BUILTIN) or a TOML file; docs/scenarios.md lists every key. A TOML
+file may start from a built-in with `base = "case2"` and override any part of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from mwov_hil.control.outer_pid import OuterGains
+from mwov_hil.model.params import ParamError, VehicleParams
+from mwov_hil.model.plant import PlantConfig
+from mwov_hil.model.uncertainty import Disturbance, Uncertainty
+from mwov_hil.trajectories import Trajectory, WaypointError, make_trajectory
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used; the message is one line that names the problem."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    trajectory: str
+    trajectory_params: Mapping[str, Any] = field(default_factory=dict)
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    duration_s: float = 30.0
+    rate_hz: float = 1000.0
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    outer: OuterGains = field(default_factory=OuterGains)
+    controller_params: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    source: str = "builtin"
+    text: str = ""  # the TOML text for a file scenario (attached to logs)
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration_s * self.rate_hz))
+
+    def make_trajectory(self) -> Trajectory:
+        try:
+            return make_trajectory(self.trajectory, **dict(self.trajectory_params))
+        except (ValueError, WaypointError) as e:
+            raise ScenarioError(f"scenario {self.name}: {e}") from None
+
+    def with_plant(self, kind: str) -> "Scenario":
+        try:
+            return dataclasses.replace(self, plant=dataclasses.replace(self.plant, kind=kind))
+        except ValueError as e:
+            raise ScenarioError(str(e)) from None
+
+    def to_dict(self) -> dict[str, Any]:
+        """A plain, JSON-able description (for logs and --json)."""
+        p = self.plant
+        return {
+            "name": self.name,
+            "source": self.source,
+            "trajectory": self.trajectory,
+            "trajectory_params": dict(self.trajectory_params),
+            "start_pose": list(self.start_pose),
+            "duration_s": self.duration_s,
+            "rate_hz": self.rate_hz,
+            "plant": {
+                "kind": p.kind,
+                "inertia_form": p.inertia_form,
+                "coriolis": p.coriolis_on,
+                "torque_limit_nm": p.torque_limit_nm,
+                "substeps": p.substeps,
+                "vehicle": dataclasses.asdict(p.nominal),
+                "disturbance": dataclasses.asdict(p.disturbance),
+                "uncertainty": dataclasses.asdict(p.uncertainty),
+            },
+            "outer": dataclasses.asdict(self.outer),
+            "controller_params": {k: dict(v) for k, v in self.controller_params.items()},
+        }
+
+
+_PAPER_DIST = Disturbance(amplitude_nm=20.0, frequency_rad_s=1.0)
+
+BUILTIN: dict[str, Scenario] = {
+    "case1": Scenario(
+        "case1", "s-curve", start_pose=(0.0, 0.0, 0.0), duration_s=30.0,
+        plant=PlantConfig(disturbance=_PAPER_DIST, uncertainty=Uncertainty("case1")),
+    ),
+    "case2": Scenario(
+        "case2", "lemniscate", start_pose=(0.0, 1.0, 0.0), duration_s=30.0,
+        plant=PlantConfig(disturbance=_PAPER_DIST, uncertainty=Uncertainty("case2")),
+    ),
+    "rectangle": Scenario("rectangle", "rectangle", start_pose=(0.0, 0.0, 0.0), duration_s=22.0),
+    "lemniscate-exp": Scenario(
+        "lemniscate-exp", "lemniscate", {"ax_m": 1.0, "ay_m": 1.0}, start_pose=(0.0, 0.0, 0.0),
+        duration_s=2 * math.pi / 0.25,
+    ),
+    "circle-spin": Scenario(
+        "circle-spin", "circle-spin", start_pose=(0.0, 0.0, 0.0), duration_s=20.0,
+        plant=PlantConfig(disturbance=Disturbance(amplitude_nm=5.0, frequency_rad_s=1.0)),
+    ),
+}
+
+_TOP_KEYS = {"name", "base", "duration_s", "rate_hz", "start_pose", "trajectory", "disturbance",
+             "uncertainty", "plant", "vehicle", "outer", "controller"}
+
+
+def _num(v: Any, what: str, positive: bool = False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ScenarioError(f"{what} must be a number, got {v!r}")
+    if positive and not v > 0:
+        raise ScenarioError(f"{what} must be > 0, got {v!r}")
+    return float(v)
+
+
+def _table(data: Mapping[str, Any], key: str) -> dict[str, Any]:
+    v = data.get(key, {})
+    if not isinstance(v, dict):
+        raise ScenarioError(f"[{key}] must be a table, got {v!r}")
+    return dict(v)
+
+
+def _replace(obj: Any, table: dict[str, Any], what: str) -> Any:
+    names = {f.name for f in dataclasses.fields(obj)}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise ScenarioError(f"unknown key(s) in [{what}]: {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+    try:
+        return dataclasses.replace(obj, **table)
+    except (ValueError, TypeError, ParamError) as e:
+        raise ScenarioError(f"[{what}]: {e}") from None
+
+
+def scenario_from_mapping(data: Mapping[str, Any], source: str = "<mapping>", base_dir: Path | None = None) -> Scenario:
+    unknown = sorted(set(data) - _TOP_KEYS)
+    if unknown:
+        raise ScenarioError(f"unknown top-level key(s): {', '.join(unknown)}; known: {', '.join(sorted(_TOP_KEYS))}")
+    base_name = data.get("base")
+    if base_name is not None:
+        if base_name not in BUILTIN:
+            raise ScenarioError(f"unknown base scenario {base_name!r}; built-ins: {', '.join(BUILTIN)}")
+        sc = BUILTIN[base_name]
+    else:
+        sc = Scenario(name="custom", trajectory="s-curve")
+    changes: dict[str, Any] = {"source": source}
+    if "name" in data:
+        changes["name"] = str(data["name"])
+    elif base_name is None:
+        changes["name"] = Path(source).stem if source != "<mapping>" else "custom"
+    if "duration_s" in data:
+        changes["duration_s"] = _num(data["duration_s"], "duration_s", positive=True)
+    if "rate_hz" in data:
+        changes["rate_hz"] = _num(data["rate_hz"], "rate_hz", positive=True)
+    if "start_pose" in data:
+        sp = data["start_pose"]
+        if not isinstance(sp, list) or len(sp) != 3:
+            raise ScenarioError(f"start_pose must be a list [x_m, y_m, phi_rad], got {sp!r}")
+        changes["start_pose"] = tuple(_num(v, "start_pose", False) for v in sp)
+    if "trajectory" in data:
+        tr = data["trajectory"]
+        if isinstance(tr, str):
+            tr = {"kind": tr}
+        if not isinstance(tr, dict) or "kind" not in tr:
+            raise ScenarioError("[trajectory] needs kind = \"s-curve\" | \"lemniscate\" | \"rectangle\" | \"circle-spin\" | \"csv\"")
+        tr = dict(tr)
+        kind = tr.pop("kind")
+        if kind == "csv" and "path" in tr and base_dir is not None and not Path(tr["path"]).is_absolute():
+            tr["path"] = str(base_dir / tr["path"])
+        changes["trajectory"], changes["trajectory_params"] = kind, tr
+    plant = sc.plant
+    ptab = _table(data, "plant")
+    if "vehicle" in data:
+        try:
+            plant = dataclasses.replace(plant, nominal=VehicleParams.from_mapping(_table(data, "vehicle"), plant.nominal))
+        except ParamError as e:
+            raise ScenarioError(str(e)) from None
+    if "disturbance" in data:
+        plant = dataclasses.replace(plant, disturbance=_replace(plant.disturbance, _table(data, "disturbance"), "disturbance"))
+    if "uncertainty" in data:
+        utab = _table(data, "uncertainty")
+        # a new kind brings its own default window unless the file sets one
+        if "kind" in utab and utab["kind"] != plant.uncertainty.kind:
+            utab.setdefault("start_s", None)
+            utab.setdefault("end_s", None)
+        plant = dataclasses.replace(plant, uncertainty=_replace(plant.uncertainty, utab, "uncertainty"))
+    if ptab:
+        for k in ("nominal", "disturbance", "uncertainty"):
+            if k in ptab:
+                raise ScenarioError(f"[plant] key {k!r} is not allowed; use the [vehicle]/[disturbance]/[uncertainty] tables")
+        plant = _replace(plant, ptab, "plant")
+    changes["plant"] = plant
+    if "outer" in data:
+        otab = {k: (tuple(v) if isinstance(v, list) else v) for k, v in _table(data, "outer").items()}
+        changes["outer"] = _replace(sc.outer, otab, "outer")
+    if "controller" in data:
+        ctab = _table(data, "controller")
+        for k, v in ctab.items():
+            if not isinstance(v, dict):
+                raise ScenarioError(f"[controller.{k}] must be a table of parameters")
+        changes["controller_params"] = ctab
+    out = dataclasses.replace(sc, **changes)
+    out.make_trajectory()  # fail now, with a clear message, rather than mid-run
+    return out
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a TOML file by path."""
+    if name_or_path in BUILTIN:
+        return BUILTIN[name_or_path]
+    path = Path(name_or_path)
+    if path.suffix != ".toml":
+        raise ScenarioError(f"unknown scenario {name_or_path!r}; built-ins: {', '.join(BUILTIN)} (or a .toml file)")
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ScenarioError(f"cannot read scenario file {path}: {e.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"scenario file {path} is not valid TOML: {e}") from None
+    sc = scenario_from_mapping(data, source=str(path), base_dir=path.parent)
+    return dataclasses.replace(sc, text=text)

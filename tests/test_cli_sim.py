@@ -1,0 +1,62 @@
+"""`mwov-hil sim` end to end, through the real console script."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+EXE = [sys.executable, "-m", "mwov_hil"]
+
+
+def sh(*args, **kw):
+    return subprocess.run(EXE + list(args), capture_output=True, text=True, timeout=300, **kw)
+
+
+def test_sim_json_has_the_documented_keys_and_values():
+    p = sh("sim", "--scenario", "case2", "--controller", "pid,nnasmc", "--plant", "paper,mismatch", "--duration", "4", "--json")
+    assert p.returncode == 0, p.stderr
+    rows = json.loads(p.stdout)
+    assert [(r["plant"], r["controller"]) for r in rows] == [("paper", "pid"), ("paper", "nnasmc"), ("mismatch", "pid"), ("mismatch", "nnasmc")]
+    for r in rows:
+        for k in ("scenario", "plant", "controller", "rmse_pos_m", "rmse_phi_rad", "max_pos_m", "rmse_wheel_rad_s",
+                  "rms_torque_nm", "chattering_nm", "nn_activity", "diverged"):
+            assert k in r
+        assert r["scenario"] == "case2" and r["diverged"] is False and 0 < r["rmse_pos_m"] < 0.2
+    assert rows[0]["nn_activity"] is None and 0.0 <= rows[1]["nn_activity"] <= 1.0
+
+
+def test_sim_table_and_plots(tmp_path):
+    p = sh("sim", "--scenario", "case1", "--controller", "smc,nnasmc-robust", "--duration", "3", "--plot", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    assert "nnasmc-robust" in p.stdout and "RMSE pos m" in p.stdout
+    pngs = sorted(x.name for x in tmp_path.glob("*.png"))
+    assert pngs == [f"case1_paper_{k}.png" for k in ("errors", "internals", "torques", "tracking", "wheels", "xy")]
+    assert all((tmp_path / n).stat().st_size > 10_000 for n in pngs)
+    assert all((tmp_path / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in pngs)
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--scenario", "case9"], "unknown scenario 'case9'"),
+        (["--controller", "lqr"], "unknown controller 'lqr'"),
+        (["--plant", "moon"], "unknown plant 'moon'"),
+        (["--rate", "0"], "--rate must be > 0"),
+        (["--rate", "-5"], "--rate must be > 0"),
+        (["--duration", "0"], "--duration must be > 0"),
+        (["--rate", "abc"], "invalid float value"),
+    ],
+)
+def test_sim_bad_input_is_one_line_and_exit_2(args, match):
+    p = sh("sim", *args)
+    assert p.returncode == 2
+    assert match in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_sim_bad_toml_exit_2(tmp_path):
+    f = tmp_path / "bad.toml"
+    f.write_text("rate_hz = [")
+    p = sh("sim", "--scenario", str(f))
+    assert p.returncode == 2 and "not valid TOML" in p.stderr and len(p.stderr.strip().splitlines()) == 1
