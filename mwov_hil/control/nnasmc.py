@@ -6,7 +6,8 @@
     u  = M0 (k1 s + k2 sgn(s) + f^)                         (14) with f replaced by f^, as in (26)
     W' = Gamma h s^T                                        (21)
 
-Eq (19), u = M0 (k1 s + k2 s') + f^, contradicts eq (14) and the proof; we implement the proof's form.
+Eq (19), u = M0 (k1 s + k2 s') + f^, contradicts eq (14) and the proof; we implement the proof's form
+(`law="proof"`, default). `law="eq19"` is eq (19) as printed, for comparison in docs/paper-notes.md.
 In (14) the network has to learn *all* of f = Lambda e' + q_d'' + H0 q' + g: there is no model
 feed-forward. Centres are the 4x7 matrix of section 5 (each row -1.5 ... 1.5). The dimensions only
 fit per wheel: wheel i feeds its own 4-vector [s_i, s_i', q_i, q_i'] and owns row i of W
@@ -30,6 +31,7 @@ from mwov_hil.model.params import VehicleParams
 
 PAPER_CENTRES = np.array([-1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5])
 LAYOUTS = ("per-wheel", "joint")
+LAWS = ("proof", "eq19")
 
 
 class NNASMC(InnerController):
@@ -48,10 +50,14 @@ class NNASMC(InnerController):
         gamma: float = 10.0,
         layout: str = "per-wheel",
         centres: "list[float] | None" = None,
+        law: str = "proof",
     ) -> None:
         super().__init__(nominal, dt, inertia_form)
         if layout not in LAYOUTS:
             raise ValueError(f"unknown NN layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
+        if law not in LAWS:
+            raise ValueError(f"unknown NNASMC law {law!r}; choose one of {', '.join(LAWS)}")
+        self.law = law
         self.k1, self.k2, self.lam, self.gamma = float(k1), float(k2), float(lam), float(gamma)
         self.layout = layout
         cvals = PAPER_CENTRES if centres is None else np.asarray(centres, dtype=float)
@@ -107,6 +113,9 @@ class NNASMC(InnerController):
             np.multiply(self._sc, h, out=self._dw)  # outer(s, h)
         self.w += self._dw
         k1, k2 = self.k1, self.k2
-        a = [k1 * s[i] + k2 * (1.0 if s[i] > 0 else (-1.0 if s[i] < 0 else 0.0)) + f[i] for i in range(4)]
         self.s, self.f_hat = s, f
+        if self.law == "eq19":  # u = M0 (k1 s + k2 s') + f^, as printed
+            u = matvec4(self._m0, [k1 * s[i] + k2 * sd[i] for i in range(4)])
+            return [u[i] + f[i] for i in range(4)]
+        a = [k1 * s[i] + k2 * (1.0 if s[i] > 0 else (-1.0 if s[i] < 0 else 0.0)) + f[i] for i in range(4)]
         return matvec4(self._m0, a)

@@ -1,0 +1,73 @@
+"""Controller step cost and offline-simulation wall time (issue 2).
+
+Prints, for every controller: the cost of one inner-controller update and of one whole ControlStack
+step (odometry + outer PID + inner + guard), median and p99 over many steps fed with the states of a
+real case-2 run; then the wall time of one 30 s simulated run (30,000 control steps + RK4 plant),
+median of 3. Timings are measured side by side in one process; the VM is noisy, so read ratios.
+"""
+
+from __future__ import annotations
+
+import gc
+import platform
+import statistics
+import time
+
+import numpy as np
+
+from mwov_hil.control import CONTROLLERS
+from mwov_hil.scenarios import load_scenario
+from mwov_hil.scenarios.build import build_stack
+from mwov_hil.sim import simulate
+
+STEPS = 20_000
+
+
+def step_costs(name: str, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    sc = load_scenario("case2")
+    stack = build_stack(sc, name)
+    inner = stack.inner
+    clock = time.perf_counter_ns
+    n = len(states)
+    t_inner = np.empty(n)
+    t_stack = np.empty(n)
+    rows = [(list(r[0:4]), list(r[4:8]), list(r[8:12]), list(r[12:16]), list(r[16:20])) for r in states]
+    gc.disable()
+    try:
+        for k, (q, w, qd, wd, ad) in enumerate(rows):
+            a = clock()
+            inner.update(q, w, qd, wd, ad)
+            t_inner[k] = clock() - a
+        stack.reset()
+        for k, (q, w, _, _, _) in enumerate(rows):
+            a = clock()
+            stack.step(k * 1e-3, q, w)
+            t_stack[k] = clock() - a
+    finally:
+        gc.enable()
+    return t_inner / 1e3, t_stack / 1e3
+
+
+def main() -> None:
+    print(f"machine: {platform.machine()}, {platform.python_implementation()} {platform.python_version()}, "
+          f"numpy {np.__version__}")
+    ref = simulate(load_scenario("case2"), "nnasmc-robust")
+    st = np.hstack([ref.block("q", 4), ref.block("w", 4), ref.block("qd", 4), ref.block("wd", 4), np.zeros((len(ref.data), 4))])[:STEPS]
+    print(f"\nController step cost over {len(st)} steps of a real case-2 trajectory (us):")
+    print(f"{'controller':15s} {'inner p50':>10s} {'inner p99':>10s} {'stack p50':>10s} {'stack p99':>10s}")
+    for name in CONTROLLERS:
+        ti, ts = step_costs(name, st)
+        print(f"{name:15s} {np.median(ti):10.2f} {np.percentile(ti, 99):10.2f} {np.median(ts):10.2f} {np.percentile(ts, 99):10.2f}")
+    print("\nWall time of one 30 s simulated run (case 1, 30,000 steps, RK4 plant, 1 substep), median of 3:")
+    for name in ("pid", "smc", "nnasmc", "nnasmc-robust"):
+        sc = load_scenario("case1")
+        walls = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            simulate(sc, name)
+            walls.append(time.perf_counter() - t0)
+        print(f"{name:15s} {statistics.median(walls):6.3f} s   (runs: {', '.join(f'{w:.3f}' for w in walls)})")
+
+
+if __name__ == "__main__":
+    main()
