@@ -148,7 +148,8 @@ def test_feedback_angle_wraps_modulo_2_pow_24_counts(node: int, angle: float, ve
     fb = WheelFeedback(node, angle, vel, FeedbackStatus(status), c)
     got = codec.decode_wheel_feedback(node, codec.encode_wheel_feedback(fb))
     span = 2**24 * 1e-4  # 1677.7216 rad
-    assert -838.8608 <= got.angle_rad <= 838.8607
+    # the decoded value is raw * 1e-4 in binary floating point: 8388607 * 1e-4 = 838.8607000000001
+    assert -838.8608 - 1e-9 <= got.angle_rad <= 838.8607 + 1e-9
     # equal to the sent angle modulo the span, within half an LSB (+ float error of the large angle)
     diff = math.remainder(got.angle_rad - angle, span)
     assert abs(diff) <= 0.5e-4 + 1e-15 * abs(angle) * 1e4

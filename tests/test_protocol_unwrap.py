@@ -60,3 +60,13 @@ def test_other_encoder_widths_and_reset() -> None:
     assert u.angle_rad is None and u.update_counts(100) == pytest.approx(100 * 2 * math.pi / 8192)
     with pytest.raises(ValueError):
         AngleUnwrapper(bits=1)
+
+
+def test_peek_predicts_update_without_changing_state():
+    from mwov_hil.protocol.unwrap import AngleUnwrapper
+
+    u = AngleUnwrapper()
+    for a in (0.0, 800.0, -800.0, 12.3456, 838.8, -838.8, 5.0):
+        p = u.peek(a)
+        assert u.peek(a) == p  # no side effect
+        assert u.update(a) == p

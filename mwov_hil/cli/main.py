@@ -13,6 +13,13 @@ from mwov_hil.cli.common import EXIT_USAGE, CliError
 # (module, command) — a new command is a new module plus one line here
 COMMANDS = [
     ("mwov_hil.cli.sim_cmd", "sim"),
+    ("mwov_hil.cli.run_cmd", "run"),
+    ("mwov_hil.cli.bus_cmd", "bus"),
+    ("mwov_hil.cli.protocol_cmd", "protocol"),
+    ("mwov_hil.cli.analyze_cmd", "analyze"),
+    ("mwov_hil.cli.view_cmd", "view"),
+    ("mwov_hil.cli.recover_cmd", "recover"),
+    ("mwov_hil.cli.export_cmd", "export"),
 ]
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -39,6 +40,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--substeps", type=int, default=None, help="RK4 substeps per control period (default 1)")
     p.add_argument("--json", action="store_true", help="print a JSON list, one object per run, instead of the table")
     p.add_argument("--plot", metavar="DIR", type=Path, default=None, help="write figures (PNG) into DIR")
+    p.add_argument("--log-dir", metavar="DIR", type=Path, default=None,
+                   help="write one MCAP run log per run into DIR (default $MWOV_HIL_LOG_DIR or ./logs)")
+    p.add_argument("--no-log", action="store_true", help="do not write MCAP run logs")
     p.set_defaults(run=run)
 
 
@@ -84,9 +88,10 @@ def run(args: argparse.Namespace) -> int:
         if p is not None and p not in PLANT_KINDS:
             raise CliError(f"unknown plant {p!r}; choose from {', '.join(PLANT_KINDS)}")
     jobs = [(sc if p is None else sc.with_plant(p), c) for sc in scenarios for p in plants for c in controllers]
+    log_dir = None if args.no_log else (args.log_dir or Path(os.environ.get("MWOV_HIL_LOG_DIR") or "logs"))
     total_steps = sum(sc.steps for sc, _ in jobs)
     bar = Progress(total_steps, delay_s=1.0)
-    rows, results = [], []
+    rows, results, logs = [], [], []
     done = 0
     t0 = time.perf_counter()
     for sc, c in jobs:
@@ -95,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
         done += sc.steps
         rows.append({"scenario": sc.name, "plant": sc.plant.kind, "controller": c, **res.metrics})
         results.append(res)
+        if log_dir is not None:
+            logs.append(_log(res, log_dir, args))
     bar.close()
     wall = time.perf_counter() - t0
     if args.json:
@@ -107,7 +114,21 @@ def run(args: argparse.Namespace) -> int:
               "chatter = mean |du| per step (N m); NN act = share of steps with a basis function > 0.01.")
     if args.plot is not None:
         _plot(results, args.plot)
+    for path in logs:
+        print(f"log: {path}", file=sys.stderr)
     return 0
+
+
+def _log(res, log_dir: Path, args: argparse.Namespace) -> Path:
+    from mwov_hil.log import LogError, log_sim_result
+    from mwov_hil.sim.runner import COLS
+
+    config = {"command": "sim", "argv": sys.argv[1:], "rate_hz": res.scenario.rate_hz,
+              "duration_s": res.scenario.duration_s}
+    try:
+        return log_sim_result(res, log_dir, config, cols=COLS)
+    except LogError as e:
+        raise CliError(f"{e} (use --no-log to run without logs)") from None
 
 
 def _plot(results, out_dir: Path) -> None:

@@ -47,6 +47,16 @@ class AngleUnwrapper:
         self._last = counts
         return self._total * self.lsb_rad
 
+    def peek(self, wrapped_angle_rad: float) -> float:
+        """The multi-turn angle `update` would return, without changing any state (for a receiver
+        that wants to check a sample's plausibility before it accepts it)."""
+        counts = round(wrapped_angle_rad / self.lsb_rad) & (self._span - 1)
+        if self._last is None:
+            total = counts - self._span if counts >= self._half else counts
+        else:
+            total = self._total + ((counts - self._last + self._half) & (self._span - 1)) - self._half
+        return total * self.lsb_rad
+
     def update(self, wrapped_angle_rad: float) -> float:
         """Feed a decoded wrapped angle (``raw * lsb_rad``); return the multi-turn angle, rad."""
         # The decoded angle is raw * lsb exactly, so rounding recovers the raw count exactly.

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Mapping
 
-from mwov_hil.control import ControlStack, make_inner
+from mwov_hil.control import ControlStack, OuterGains, make_inner
 from mwov_hil.scenarios.scenario import Scenario, ScenarioError
 
 
@@ -17,12 +17,16 @@ def build_stack(sc: Scenario, controller: str, overrides: Mapping[str, Any] | No
         inner = make_inner(controller, sc.plant.nominal, sc.dt, **params)
     except ValueError as e:
         raise ScenarioError(str(e)) from None
+    try:
+        gains = OuterGains(**dict(sc.outer))
+    except (TypeError, ValueError) as e:
+        raise ScenarioError(f"scenario {sc.name}: bad [outer] gains: {e}") from None
     return ControlStack(
         sc.make_trajectory(),
         inner,
         sc.plant.nominal,
         sc.dt,
         pose0=sc.start_pose,
-        outer_gains=sc.outer,
+        outer_gains=gains,
         torque_limit_nm=sc.plant.torque_limit_nm,
     )

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-from mwov_hil.control.outer_pid import OuterGains
 from mwov_hil.model.params import ParamError, VehicleParams
 from mwov_hil.model.plant import PlantConfig
 from mwov_hil.model.uncertainty import Disturbance, Uncertainty
+from mwov_hil.scenarios.faults import FaultConfig
 from mwov_hil.trajectories import Trajectory, WaypointError, make_trajectory
 
 
@@ -33,8 +33,11 @@ class Scenario:
     duration_s: float = 30.0
     rate_hz: float = 1000.0
     plant: PlantConfig = field(default_factory=PlantConfig)
-    outer: OuterGains = field(default_factory=OuterGains)
+    #: overrides of the outer-loop gains (control.OuterGains field names); plain data so that this
+    #: module, which the plant emulator also uses, never imports the controllers
+    outer: Mapping[str, Any] = field(default_factory=dict)
     controller_params: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    faults: FaultConfig = field(default_factory=FaultConfig)  # injected by the plant emulator
     source: str = "builtin"
     text: str = ""  # the TOML text for a file scenario (attached to logs)
 
@@ -79,8 +82,9 @@ class Scenario:
                 "disturbance": dataclasses.asdict(p.disturbance),
                 "uncertainty": dataclasses.asdict(p.uncertainty),
             },
-            "outer": dataclasses.asdict(self.outer),
+            "outer": dict(self.outer),
             "controller_params": {k: dict(v) for k, v in self.controller_params.items()},
+            "faults": dataclasses.asdict(self.faults),
         }
 
 
@@ -106,8 +110,11 @@ BUILTIN: dict[str, Scenario] = {
     ),
 }
 
+#: field names of control.OuterGains that a scenario may override
+OUTER_KEYS = ("kp", "ki", "kd", "v_max_m_s", "w_max_rad_s", "i_max", "i_zone")
+
 _TOP_KEYS = {"name", "base", "duration_s", "rate_hz", "start_pose", "trajectory", "disturbance",
-             "uncertainty", "plant", "vehicle", "outer", "controller"}
+             "uncertainty", "plant", "vehicle", "outer", "controller", "faults"}
 
 
 def _num(v: Any, what: str, positive: bool = False) -> float:
@@ -196,13 +203,28 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = "<mapping>", ba
     changes["plant"] = plant
     if "outer" in data:
         otab = {k: (tuple(v) if isinstance(v, list) else v) for k, v in _table(data, "outer").items()}
-        changes["outer"] = _replace(sc.outer, otab, "outer")
+        unknown = sorted(set(otab) - set(OUTER_KEYS))
+        if unknown:
+            raise ScenarioError(f"unknown key(s) in [outer]: {', '.join(unknown)}; known: {', '.join(OUTER_KEYS)}")
+        for k, v in otab.items():
+            vals = v if isinstance(v, tuple) else (v,)
+            if (k in ("kp", "ki", "kd")) != isinstance(v, tuple) or (isinstance(v, tuple) and len(v) != 3):
+                raise ScenarioError(f"[outer] {k} must be {'a list of 3 numbers' if k in ('kp', 'ki', 'kd') else 'a number'}, got {v!r}")
+            for x in vals:
+                if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x) or x < 0:
+                    raise ScenarioError(f"[outer] {k} must hold non-negative numbers, got {v!r}")
+        changes["outer"] = {**sc.outer, **otab}
     if "controller" in data:
         ctab = _table(data, "controller")
         for k, v in ctab.items():
             if not isinstance(v, dict):
                 raise ScenarioError(f"[controller.{k}] must be a table of parameters")
         changes["controller_params"] = ctab
+    if "faults" in data:
+        try:
+            changes["faults"] = FaultConfig.from_mapping(_table(data, "faults"))
+        except ValueError as e:
+            raise ScenarioError(f"[faults]: {e}") from None
     out = dataclasses.replace(sc, **changes)
     out.make_trajectory()  # fail now, with a clear message, rather than mid-run
     return out

@@ -1,0 +1,79 @@
+"""Exports of a run log: CAN frames as a can-utils candump log, cycles as CSV or Parquet."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import IO
+
+import numpy as np
+
+from mwov_hil.analysis.reader import RunData
+from mwov_hil.analysis.series import pose_on_cycles
+from mwov_hil.log import channels as ch
+from mwov_hil.log.errors import LogError
+from mwov_hil.log.mcap_read import read_summary, read_topics
+from mwov_hil.log.records import CYCLE_FIELDS
+from mwov_hil.log.schemas import decode_can
+
+
+def candump_line(t_ns: int, channel: str, can_id: int, extended: bool, data: bytes, direction: str = "") -> str:
+    """`(1700000000.123456) can0 123#DEADBEEF` (candump -L); the time is formatted from integer ns."""
+    sec, rem = divmod(int(t_ns), 1_000_000_000)
+    ident = f"{can_id:08X}" if extended else f"{can_id:03X}"
+    return f"({sec}.{rem // 1000:06d}) {channel} {ident}#{data.hex().upper()}{' ' + direction if direction else ''}\n"
+
+
+def export_candump(path: Path, out: IO[str], channel: str = "can0", direction: bool = False) -> int:
+    """Write every /can/tx and /can/rx frame in log-time order; returns the number of frames.
+
+    `direction` appends python-can's ` T`/` R` marker (can-utils' canplayer ignores it)."""
+    summary = read_summary(path)
+    if summary is None or not any(c.topic in (ch.CAN_TX, ch.CAN_RX) for c in summary.channels.values()):
+        raise LogError(f"{path}: no {ch.CAN_TX} or {ch.CAN_RX} channel (not a mwov-hil run log?)")
+    msgs = read_topics(path, [ch.CAN_TX, ch.CAN_RX], summary)
+    tx, rx = msgs[ch.CAN_TX], msgs[ch.CAN_RX]
+    times = np.concatenate([tx.log_time, rx.log_time])
+    order = np.argsort(times, kind="stable")  # ties: tx before rx, each in file order
+    frames = tx.data + rx.data
+    n_tx = len(tx.data)
+    write = out.write
+    for i in order.tolist():
+        _, cid, ext, _, data = decode_can(frames[i])
+        write(candump_line(int(times[i]), channel, cid, ext, data, ("T" if i < n_tx else "R") if direction else ""))
+    return len(order)
+
+
+def cycles_table(run: RunData):  # -> pyarrow.Table
+    """The cycle time series with the log time and the pose the metrics use (truth where known)."""
+    import pyarrow as pa
+
+    pose, from_truth = pose_on_cycles(run.cycles, run.truth)
+    cols = {"log_time_ns": pa.array(run.cycle_log_ns.astype(np.int64))}
+    for j, name in enumerate(CYCLE_FIELDS):
+        cols[name] = pa.array(run.cycles[:, j])
+    for j, a in enumerate(("x", "y", "phi")):
+        cols[f"pose_{a}"] = pa.array(pose[:, j])
+    cols["pose_from_truth"] = pa.array(from_truth)
+    return pa.table(cols)
+
+
+def export_cycles(run: RunData, out_dir: Path, fmt: str) -> Path:
+    """Write out_dir/<log stem>.csv or .parquet."""
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        table = cycles_table(run)
+        p = out_dir / f"{run.path.stem}.{fmt}"
+        if fmt == "csv":
+            import pyarrow.csv as pcsv
+
+            pcsv.write_csv(table, p)
+        elif fmt == "parquet":
+            import pyarrow.parquet as pq
+
+            pq.write_table(table, p)
+        else:
+            raise ValueError(fmt)
+    except OSError as e:
+        raise LogError(f"cannot write {fmt} to {out_dir}: {e.strerror or e}") from None
+    return p

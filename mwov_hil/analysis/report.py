@@ -1,0 +1,130 @@
+"""What `mwov-hil analyze` reports per run: metrics (metrics.py), loop timing, frame statistics."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mwov_hil.analysis.metrics import format_table
+from mwov_hil.analysis.reader import RunData
+from mwov_hil.analysis.series import col
+from mwov_hil.log import channels as ch
+
+
+def _pct(a: np.ndarray, q: float) -> float | None:
+    return float(np.percentile(a, q)) if a.size else None
+
+
+def timing_stats(cycles: np.ndarray) -> dict[str, Any]:
+    """Lateness/compute percentiles in us, overrun and hold cycle counts (all 0 in a simulation)."""
+    late, comp = col(cycles, "lateness_us"), col(cycles, "compute_us")
+    late, comp = late[np.isfinite(late)], comp[np.isfinite(comp)]
+    return {
+        "cycles": int(len(cycles)),
+        "lateness_p50_us": _pct(late, 50), "lateness_p99_us": _pct(late, 99),
+        "lateness_max_us": float(late.max()) if late.size else None,
+        "compute_p50_us": _pct(comp, 50), "compute_p99_us": _pct(comp, 99),
+        "compute_max_us": float(comp.max()) if comp.size else None,
+        "overruns": int(np.nansum(col(cycles, "overrun") > 0.5)),
+        "hold_cycles": int(np.nansum(col(cycles, "hold") > 0.5)),
+    }
+
+
+def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(_flatten(v, f"{prefix}{k}."))
+    elif isinstance(d, (int, float, str, bool)) or d is None:
+        out[prefix[:-1]] = d
+    return out
+
+
+def frame_stats(run: RunData) -> dict[str, Any]:
+    """Frame counts from the MCAP Statistics; drops and counters from the "summary" metadata."""
+    s = run.summary
+    log_info = s.get("log", {}) if isinstance(s.get("log"), dict) else {}
+    counters = {k: v for k, v in _flatten({k: v for k, v in s.items() if k not in ("metrics", "log")}).items()
+                if isinstance(v, (int, float)) and not isinstance(v, bool)}
+    return {
+        "can_tx_frames": run.counts.get(ch.CAN_TX, 0),
+        "can_rx_frames": run.counts.get(ch.CAN_RX, 0),
+        "messages": int(sum(run.counts.values())),
+        "dropped_log_messages": log_info.get("dropped"),
+        "counters": counters,
+        "summary_present": bool(s),
+    }
+
+
+def _plant(run: RunData) -> str | None:
+    c = run.config
+    if isinstance(c.get("plant"), str):
+        return c["plant"]
+    sc = c.get("scenario")
+    if isinstance(sc, dict) and isinstance(sc.get("plant"), dict):
+        return sc["plant"].get("kind")
+    return None
+
+
+def run_report(run: RunData) -> dict[str, Any]:
+    r = run.run
+    return {
+        "file": str(run.path),
+        "mode": r.get("mode"),
+        "scenario": r.get("scenario"),
+        "plant": _plant(run),
+        "controller": r.get("controller"),
+        "start_utc": r.get("start_utc"),
+        "metrics": run.metrics(),
+        "timing": timing_stats(run.cycles),
+        "frames": frame_stats(run),
+        "events": [{"t_ns": e.t_ns, "level": e.level, "message": e.message, **({"fields": e.fields} if e.fields else {})}
+                   for e in run.events if e.level in ("warning", "error", "fatal")],
+    }
+
+
+def _table(heads: list[str], rows: list[list[str]], left: int = 1) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(heads)]
+
+    def line(cells: list[str]) -> str:
+        return "  ".join(c.ljust(w) if i < left else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join([line(heads), "  ".join("-" * w for w in widths)] + [line(r) for r in rows])
+
+
+def _f(v: Any, fmt: str = "{:.1f}") -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return fmt.format(v) if isinstance(v, float) else str(v)
+
+
+def format_reports(reports: list[dict[str, Any]]) -> str:
+    """The metric table (format_table, as `mwov-hil sim` prints it), then timing, then frames."""
+    names = [Path(r["file"]).name for r in reports]
+    rows = [{"run": n, "mode": r["mode"], "scenario": r["scenario"], "plant": r["plant"] or "-",
+             "controller": r["controller"], **r["metrics"]} for n, r in zip(names, reports)]
+    out = [format_table(rows, keys=("run", "mode", "scenario", "plant", "controller"))]
+    trows = []
+    for n, r in zip(names, reports):
+        t = r["timing"]
+        sim = r["mode"] == "sim"  # the simulation has no clock: its timing fields are 0 by definition
+        trows.append([n, str(t["cycles"])] + ["-" if sim else _f(t[k]) for k in (
+            "lateness_p50_us", "lateness_p99_us", "lateness_max_us", "compute_p50_us", "compute_p99_us")]
+            + ["-" if sim else str(t["overruns"]), "-" if sim else str(t["hold_cycles"])])
+    out += ["", "loop timing (us)", _table(["run", "cycles", "late p50", "late p99", "late max", "compute p50",
+                                            "compute p99", "overruns", "hold"], trows)]
+    frows = [[n, str(r["frames"]["can_tx_frames"]), str(r["frames"]["can_rx_frames"]), str(r["frames"]["messages"]),
+              _f(r["frames"]["dropped_log_messages"])] for n, r in zip(names, reports)]
+    out += ["", "frames and log", _table(["run", "/can/tx", "/can/rx", "messages", "log dropped"], frows)]
+    for n, r in zip(names, reports):
+        c = r["frames"]["counters"]
+        if c:
+            out.append(f"{n}: " + ", ".join(f"{k}={_f(v, '{:.6g}')}" for k, v in sorted(c.items())))
+        if not r["frames"]["summary_present"]:
+            out.append(f"{n}: no summary metadata (recovered or interrupted run)")
+        for e in r["events"]:
+            out.append(f"{n}: {e['level']}: {e['message']}" + (f" {e['fields']}" if e.get("fields") else ""))
+    return "\n".join(out)

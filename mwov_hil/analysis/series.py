@@ -1,0 +1,76 @@
+"""Per-cycle arrays -> metrics.Series: the one conversion used by the HIL end-of-run summary and by
+`mwov-hil analyze`, so the metrics printed at the end of a run and those computed from its MCAP agree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mwov_hil.analysis.metrics import Series
+from mwov_hil.log.records import CYCLE_FIELDS, CYCLE_INDEX
+
+#: truth samples closer than this to a cycle's t_s are that cycle's truth (no interpolation);
+#: covers the ns rounding of t_s in the MCAP publish time
+MATCH_TOL_S = 1e-6
+
+
+def block(cycles: np.ndarray, prefix: str, n: int) -> np.ndarray:
+    """Columns prefix1..prefix4 (n=4) or prefix_x/_y/_phi (n=3) of an (N, len(CYCLE_FIELDS)) array."""
+    i = CYCLE_INDEX[f"{prefix}1"] if n == 4 else CYCLE_INDEX[f"{prefix}_x"]
+    return cycles[:, i:i + n]
+
+
+def col(cycles: np.ndarray, name: str) -> np.ndarray:
+    return cycles[:, CYCLE_INDEX[name]]
+
+
+def pose_on_cycles(cycles: np.ndarray, truth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(pose (N, 3), from_truth (N,) bool): truth at the cycles' t_s where the truth covers it, else the estimate.
+
+    Truth rows are (t_s, x, y, phi). If every cycle has a truth sample at the same t_s (simulation,
+    lockstep HIL), those values are used as they are; otherwise x, y and the unwrapped heading are
+    interpolated linearly (also across gaps in the truth stream).
+    """
+    est = block(cycles, "est", 3).astype(float, copy=True)
+    n = len(cycles)
+    if truth is None or len(truth) == 0 or n == 0:
+        return est, np.zeros(n, dtype=bool)
+    tr = np.asarray(truth, dtype=float)
+    tr = tr[np.argsort(tr[:, 0], kind="stable")]
+    t = col(cycles, "t_s")
+    if len(tr) == n and np.all(np.abs(tr[:, 0] - t) < MATCH_TOL_S):
+        return tr[:, 1:4].copy(), np.ones(n, dtype=bool)
+    tt = tr[:, 0]
+    inside = (t >= tt[0] - MATCH_TOL_S) & (t <= tt[-1] + MATCH_TOL_S)
+    pose = est
+    if inside.any():
+        phi = np.unwrap(tr[:, 3])
+        ti = t[inside]
+        pose[inside, 0] = np.interp(ti, tt, tr[:, 1])
+        pose[inside, 1] = np.interp(ti, tt, tr[:, 2])
+        pose[inside, 2] = np.interp(ti, tt, phi)
+    return pose, inside
+
+
+def series_from_arrays(cycles: np.ndarray, truth: np.ndarray | None, *, has_nn: bool = False,
+                       diverged: bool = False) -> Series:
+    """The metrics input of a run.
+
+    cycles: (N, len(CYCLE_FIELDS)) rows in CYCLE_FIELDS order (records.py); truth: (M, 4) rows
+    (t_s, x, y, phi) or None. pose = truth on the cycles' t_s where available, else the estimate;
+    wheel_ref = wd*, wheel = w*, torque = u*; nn_active from its column when `has_nn`.
+    """
+    cycles = np.asarray(cycles, dtype=float)
+    if cycles.ndim != 2 or cycles.shape[1] != len(CYCLE_FIELDS):
+        raise ValueError(f"cycles must be (N, {len(CYCLE_FIELDS)}), got {cycles.shape}")
+    pose, _ = pose_on_cycles(cycles, truth)
+    return Series(
+        t=col(cycles, "t_s"),
+        ref=block(cycles, "ref", 3),
+        pose=pose,
+        wheel_ref=block(cycles, "wd", 4),
+        wheel=block(cycles, "w", 4),
+        torque=block(cycles, "u", 4),
+        nn_active=col(cycles, "nn_active") > 0.5 if has_nn else None,
+        diverged=bool(diverged),
+    )

@@ -1,0 +1,113 @@
+"""Open python-can buses from CLI flags, python-can's config files and environment variables.
+
+Flags follow python-can's own tools: -i/--interface, -c/--channel, -b/--bitrate, plus repeatable
+`--bus-opt KEY=VALUE` for backend options (e.g. host=127.0.0.1 port=29536 for socketcand). Anything
+not given on the command line comes from python-can's configuration (CAN_INTERFACE, CAN_CHANNEL,
+CAN_BITRATE, CAN_CONFIG environment variables; ~/.canrc, ~/.config/can.conf, ./can.ini), exactly as
+python-can resolves it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+
+class BusError(RuntimeError):
+    """A bus that cannot be opened; one line naming the bus and the reason."""
+
+
+def _coerce(v: str) -> Any:
+    low = v.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    for conv in (int, float):
+        try:
+            return conv(v)
+        except ValueError:
+            pass
+    return v
+
+
+@dataclass
+class BusSpec:
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def kwargs(self) -> dict[str, Any]:
+        kw: dict[str, Any] = {k: v for k, v in (("interface", self.interface), ("channel", self.channel),
+                                               ("bitrate", self.bitrate)) if v is not None}
+        kw.update(self.options)
+        return kw
+
+    def describe(self) -> str:
+        kw = self.kwargs()
+        return ", ".join(f"{k}={v}" for k, v in kw.items()) or "python-can configuration"
+
+    def to_args(self) -> list[str]:
+        """The CLI flags that reproduce this spec (to start a child process on the same bus)."""
+        out: list[str] = []
+        if self.interface:
+            out += ["-i", self.interface]
+        if self.channel:
+            out += ["-c", self.channel]
+        if self.bitrate:
+            out += ["-b", str(self.bitrate)]
+        for k, v in self.options.items():
+            out += ["--bus-opt", f"{k}={v}"]
+        return out
+
+    @staticmethod
+    def configured() -> bool:
+        """True if python-can's config files or environment name an interface."""
+        try:
+            cfg = can.util.load_config()
+        except Exception:
+            return False
+        return bool(cfg.get("interface"))
+
+
+def add_bus_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("CAN bus (python-can)")
+    g.add_argument("-i", "--interface", default=None,
+                   help="python-can interface: socketcand (default: a hub on 127.0.0.1), socketcan, virtual, ...")
+    g.add_argument("-c", "--channel", default=None, help="channel, e.g. vcan0, can0")
+    g.add_argument("-b", "--bitrate", type=int, default=None, help="bitrate in bit/s (e.g. 1000000)")
+    g.add_argument("--bus-opt", action="append", default=[], metavar="KEY=VALUE",
+                   help="extra python-can bus option, repeatable (e.g. host=127.0.0.1 port=29536)")
+
+
+def spec_from_args(args: argparse.Namespace) -> BusSpec:
+    opts: dict[str, Any] = {}
+    for item in args.bus_opt:
+        if "=" not in item:
+            raise BusError(f"--bus-opt expects KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        opts[k.strip()] = _coerce(v.strip())
+    if args.bitrate is not None and args.bitrate <= 0:
+        raise BusError(f"--bitrate must be > 0, got {args.bitrate}")
+    return BusSpec(args.interface, args.channel, args.bitrate, opts)
+
+
+def open_bus(spec: BusSpec, **extra: Any) -> can.BusABC:
+    kw = spec.kwargs()
+    if kw.get("interface") == "socketcand":
+        # python-can's client warns "Got incomplete message" whenever TCP splits a frame's text across
+        # two reads, which it then handles correctly; keep real errors only.
+        logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
+        kw.setdefault("host", "127.0.0.1")
+        kw.setdefault("port", 29536)
+        kw.setdefault("channel", "vcan0")
+        kw.setdefault("tcp_tune", True)
+    kw.update(extra)
+    try:
+        return can.Bus(**kw)
+    except Exception as e:  # python-can raises many types (CanError, OSError, ValueError, ImportError...)
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise BusError(f"cannot open CAN bus ({spec.describe()}): {msg}") from None

@@ -1,0 +1,232 @@
+"""`mwov-hil run`: a HIL session. Controller node at 1 kHz over CAN against the plant emulator
+(embedded default: hub + emulator as child processes) or real motor drivers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+
+from mwov_hil.bus.factory import BusError, BusSpec, add_bus_arguments, spec_from_args
+from mwov_hil.cli.common import CliError, Progress
+from mwov_hil.control import CONTROLLERS
+from mwov_hil.model.plant import PLANT_KINDS
+from mwov_hil.runtime.children import ChildError
+from mwov_hil.runtime.node import NodeConfig, NodeError
+from mwov_hil.scenarios import BUILTIN, ScenarioError, load_scenario
+
+EXIT_ERROR = 1  # the run could not start or the bus failed
+EXIT_FAULT_STOP = 3  # the run was ended by a fault (driver fault/reset, feedback lost too long)
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="HIL run: the controller over CAN against the plant emulator or real drivers",
+                       description="Run the controller node at the control rate over CAN. Without bus flags it starts "
+                       "a loopback hub and the plant emulator as child processes (no hardware, no kernel CAN).")
+    p.add_argument("-s", "--scenario", default="case2", help=f"built-in ({', '.join(BUILTIN)}) or TOML file (default case2)")
+    p.add_argument("-C", "--controller", default="nnasmc-robust", help=f"one of {', '.join(CONTROLLERS)} (default nnasmc-robust)")
+    p.add_argument("-p", "--plant", choices=sorted(PLANT_KINDS), default=None, help="emulated plant (default: the scenario's)")
+    p.add_argument("--lockstep", action="store_true", help="deterministic: plant and controller advance one period per command")
+    p.add_argument("--duration", type=float, default=None, help="run length in s (default: the scenario's)")
+    add_bus_arguments(p)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--emulator", dest="emulator", action="store_true", default=None,
+                   help="also start the plant emulator on the given bus (e.g. -i socketcan -c vcan0)")
+    g.add_argument("--no-emulator", dest="emulator", action="store_false", help="real drivers: start no emulator")
+    p.add_argument("--log-dir", default=None, help="where the MCAP log goes (default ./logs or $MWOV_HIL_LOG_DIR)")
+    p.add_argument("--no-log", action="store_true", help="do not write an MCAP log")
+    p.add_argument("--rerun", action="store_true", help="stream to Rerun live (batched, off the control thread)")
+    p.add_argument("--rt", type=int, default=None, metavar="PRIO", help="try SCHED_FIFO at this priority (e.g. 50)")
+    p.add_argument("--cpu", type=int, default=None, help="pin the controller to this CPU")
+    p.add_argument("--stale-periods", type=int, default=3, help="hold zero torque after this many periods without feedback (default 3)")
+    p.add_argument("--startup-timeout", type=float, default=5.0, help="seconds to wait for the drivers' heartbeats (default 5)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mwov_hil.runtime.session import Session, SessionConfig
+    from mwov_hil.runtime.summary import format_summary, summarize
+
+    try:
+        sc = load_scenario(args.scenario)
+        if args.plant:
+            sc = sc.with_plant(args.plant)
+    except ScenarioError as e:
+        raise CliError(str(e)) from None
+    if args.controller not in CONTROLLERS:
+        raise CliError(f"unknown controller {args.controller!r}; choose from {', '.join(CONTROLLERS)}")
+    if args.duration is not None:
+        if not args.duration > 0:
+            raise CliError(f"--duration must be > 0 s, got {args.duration}")
+        import dataclasses
+
+        sc = dataclasses.replace(sc, duration_s=args.duration)
+    if args.stale_periods < 1:
+        raise CliError(f"--stale-periods must be >= 1, got {args.stale_periods}")
+    if not args.startup_timeout > 0:
+        raise CliError("--startup-timeout must be > 0")
+    try:
+        spec = spec_from_args(args)
+    except BusError as e:
+        raise CliError(str(e)) from None
+    embedded = spec.interface is None and spec.channel is None and not spec.options and not BusSpec.configured()
+    emulator = embedded or (args.emulator if args.emulator is not None else spec.interface == "virtual")
+    mode = "hil-lockstep" if args.lockstep else "hil"
+
+    def say(level: str, text: str) -> None:
+        if not args.quiet or level in ("warning", "error"):
+            print(f"mwov-hil run: {text}", file=sys.stderr, flush=True)
+
+    bar = Progress(sc.steps, delay_s=0.5) if not args.quiet else None
+    last_line = [time.monotonic()]
+
+    def progress(k: int, n: int, node) -> None:
+        if bar is None:
+            return
+        e = node.stack.outer.error
+        label = f"t={k * sc.dt:5.1f}s err={(e[0] ** 2 + e[1] ** 2) ** 0.5 * 100:5.2f}cm hold={node.holds}"
+        if bar.enabled:
+            bar.update(k, label)
+        elif time.monotonic() - last_line[0] > 5.0:
+            last_line[0] = time.monotonic()
+            print(f"mwov-hil run: {k / n * 100:5.1f}%  {label}", file=sys.stderr, flush=True)
+
+    logger = None
+    rerun_srv = None
+    if args.rerun and args.no_log:
+        raise CliError("--rerun streams from the log writer thread; it cannot be combined with --no-log")
+    if not args.no_log:
+        from mwov_hil.control import make_inner
+
+        live = None
+        if args.rerun:
+            rerun_srv, live = _start_rerun(args, sc, say)
+        try:
+            logger = _open_log(args, sc, mode, make_inner(args.controller, sc.plant.nominal, sc.dt).has_nn, live)
+        except CliError:
+            if rerun_srv is not None:
+                rerun_srv.stop()
+            raise
+    cfg = SessionConfig(args.scenario, sc, args.controller, spec, embedded, emulator,
+                        NodeConfig(lockstep=args.lockstep, stale_periods=args.stale_periods,
+                                   startup_timeout_s=args.startup_timeout),
+                        on_event=say, progress=progress, rt_priority=args.rt, cpu=args.cpu)
+    session = Session(cfg, logger)
+    stop = {"sig": None}
+
+    def on_signal(signum, frame) -> None:
+        stop["sig"] = signum
+        if session.node is not None:
+            session.node.request_stop("signal")
+        else:
+            raise KeyboardInterrupt
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    summary = None
+    try:
+        where = "embedded hub + plant emulator (127.0.0.1)" if embedded else spec.describe()
+        say("info", f"{sc.name} / {sc.plant.kind} / {args.controller}, {'lockstep' if args.lockstep else 'real time'} "
+                    f"at {sc.rate_hz:g} Hz for {sc.duration_s:g} s on {where}")
+        session.open()
+        res = session.run()
+        if bar is not None:
+            bar.close()
+        summary = summarize(res, session.node.stack.inner.has_nn, sc.name, sc.plant.kind, args.controller, mode)
+        if res.stopped_by == "signal":
+            code = 128 + (stop["sig"] or signal.SIGINT)
+        elif res.stopped_by == "fault":
+            code = EXIT_FAULT_STOP
+    except (NodeError, ChildError, BusError) as e:
+        if logger is not None:
+            logger.event(time.time_ns(), "fatal", str(e))
+        session.close()
+        _close_log(logger, None)
+        if logger is not None:
+            print(f"mwov-hil run: log written to {logger.path} (run did not complete)", file=sys.stderr)
+        raise CliError(str(e), code=getattr(e, "code", EXIT_ERROR)) from None
+    except KeyboardInterrupt:
+        code = 130
+    except BaseException as e:
+        if logger is not None:
+            logger.event(time.time_ns(), "fatal", f"{type(e).__name__}: {e}")
+        session.close()
+        _close_log(logger, None)
+        raise
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    session.close()
+    _close_log(logger, summary)
+    if rerun_srv is not None:
+        rerun_srv.stop()
+        say("info", f"Rerun recording saved to {rerun_srv.save}" if getattr(rerun_srv, "save", None) else "Rerun viewer stopped")
+    if summary is not None:
+        if args.json:
+            json.dump(summary, sys.stdout, indent=2, default=str)
+            sys.stdout.write("\n")
+        else:
+            print(format_summary(summary))
+    if logger is not None:
+        print(f"mwov-hil run: log written to {logger.path}", file=sys.stderr)
+    if code == 0 and summary is not None and summary.get("diverged"):
+        code = EXIT_ERROR
+    return code
+
+
+def _start_rerun(args, sc, say):
+    """Headless: a Rerun CLI receiver bound to 127.0.0.1 saving next to the log; with a display: the viewer."""
+    import os
+    from pathlib import Path
+
+    from mwov_hil.log.errors import LogError
+    from mwov_hil.log.rerun_live import has_display, launch_rerun
+
+    log_dir = Path(args.log_dir or os.environ.get("MWOV_HIL_LOG_DIR", "logs"))
+    log_dir.mkdir(parents=True, exist_ok=True)
+    viewer = has_display()
+    save = None if viewer else log_dir / f"live_{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}_{sc.name}_{args.controller}.rrd"
+    try:
+        srv = launch_rerun(save=save, viewer=viewer)
+    except LogError as e:
+        raise CliError(f"cannot start Rerun: {e}") from None
+    say("info", f"streaming to Rerun at {srv.url}" + ("" if viewer else f" (no display: recording to {save})"))
+    return srv, srv.url
+
+
+def _open_log(args, sc, mode, has_nn: bool, live=None):
+    import os
+    from pathlib import Path
+
+    from mwov_hil.log.errors import LogError
+    from mwov_hil.log.process_logger import open_process_run_log
+    from mwov_hil.protocol import DBC_PATH
+
+    log_dir = Path(args.log_dir or os.environ.get("MWOV_HIL_LOG_DIR", "logs"))
+    attachments = {"mwov.dbc": Path(DBC_PATH).read_bytes()}
+    if sc.text:
+        attachments[Path(sc.source).name] = sc.text.encode()
+    else:
+        attachments[f"{sc.name}.json"] = json.dumps(sc.to_dict(), indent=2).encode()
+    config = {"scenario": sc.to_dict(), "controller": args.controller, "mode": mode,
+              "argv": sys.argv, "lockstep": args.lockstep}
+    try:
+        # The writer runs in its own process (log/ring.py says why); Rerun streams from there too.
+        return open_process_run_log(log_dir, sc.name, args.controller, mode=mode, config=config,
+                                    attachments=attachments, has_nn=has_nn, rerun_url=live)
+    except LogError as e:
+        raise CliError(str(e)) from None
+    except OSError as e:
+        raise CliError(f"cannot create log in {log_dir}: {e.strerror or e}") from None
+
+
+def _close_log(logger, summary) -> None:
+    if logger is None:
+        return
+    if summary is not None:
+        logger.set_summary(summary)
+    logger.close()

@@ -1,0 +1,60 @@
+"""`mwov-hil view`: a run log in Rerun (x-y path, tracking errors, wheels, |s| and |W|, loop timing)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from mwov_hil.cli.common import CliError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "view",
+        help="show a run log in Rerun (opens a viewer if there is a display, else writes an .rrd)",
+        description="Build a Rerun recording with a blueprint from FILE.mcap. With a display (DISPLAY or "
+        "WAYLAND_DISPLAY) a native viewer opens on 127.0.0.1; without one the recording is saved to --save, "
+        "or next to FILE as FILE.rrd.",
+    )
+    p.add_argument("file", type=Path, metavar="FILE.mcap")
+    p.add_argument("--save", type=Path, default=None, metavar="OUT.rrd", help="write the recording to OUT.rrd")
+    p.add_argument("--max-rows", type=int, default=None,
+                   help="decimate the time series to at most this many rows (default 200000)")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from mwov_hil.analysis import view
+    from mwov_hil.analysis.reader import load_run
+    from mwov_hil.log.errors import LogError
+    from mwov_hil.log.rerun_live import has_display, launch_rerun
+
+    max_rows = view.MAX_ROWS if args.max_rows is None else args.max_rows
+    if max_rows < 1:
+        raise CliError(f"--max-rows must be >= 1, got {max_rows}")
+    try:
+        run_data = load_run(args.file)
+        if len(run_data.cycles) == 0:
+            raise CliError(f"{args.file}: no control cycles logged")
+        if has_display() and args.save is None:
+            srv = launch_rerun(viewer=True)  # left running for the user; bound to 127.0.0.1
+            info = view.send_to_viewer(run_data, srv.url, None, max_rows)
+            print(f"sent {info.rows} rows to the Rerun viewer on 127.0.0.1:{srv.port}", file=sys.stderr)
+            return 0
+        out = args.save
+        if out is None:
+            out = args.file.with_suffix(".rrd")
+            print(f"no display (DISPLAY/WAYLAND_DISPLAY unset): saving the recording to {out}", file=sys.stderr)
+        if not out.parent.is_dir():
+            raise CliError(f"cannot write {out}: no such directory {out.parent}")
+        try:
+            info = view.save_rrd(run_data, out, max_rows)
+        except (OSError, RuntimeError) as e:  # the Rerun SDK reports file errors as RuntimeError
+            raise CliError(f"cannot write {out}: {e}") from None
+        extra = f" (every {info.step}th cycle)" if info.step > 1 else ""
+        print(f"wrote {out}: {info.rows} rows{extra}, {len(info.entities)} entities; "
+              f"open it with `rerun {out}`", file=sys.stderr)
+    except LogError as e:
+        raise CliError(str(e)) from None
+    return 0

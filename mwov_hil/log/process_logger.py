@@ -1,0 +1,140 @@
+"""The run log written by a separate process, fed from the control loop through a shared-memory ring.
+
+`ProcessRunLogger` has the RunLogger API the runtime calls (can, cycle, wheel_command,
+wheel_feedback, truth, event, set_summary, close, path). Each call packs one fixed-layout record into
+the ring (about 1-2 us); `python -m mwov_hil.log.process_writer` drains the ring into an ordinary
+RunLogger in its own process, so serialisation, compression and Rerun streaming never take the
+controller's GIL.
+
+Crash behaviour: the writer survives its parent. If the controller is SIGKILLed, the writer notices
+(its parent changes), drains what is in the ring and finalises a valid indexed MCAP: nothing that
+reached the ring is lost. If the writer itself is killed, the file is torn at its last 100 ms flush
+and `mwov-hil recover` applies.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import select
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from mwov_hil.log.errors import LogError
+from mwov_hil.log.records import CYCLE_FIELDS
+from mwov_hil.log.ring import Ring
+from mwov_hil.log.writer import LogSummary
+
+T_CAN, T_CYCLE, T_CMD, T_FB, T_TRUTH, T_EVENT = 1, 2, 3, 4, 5, 6
+F_CAN = struct.Struct("<qIBBq8s")  # t_ns, id, tx, dlc, bus_t_ns (-1: none), data
+F_CYCLE = struct.Struct(f"<q{len(CYCLE_FIELDS)}d")
+F_CMD = struct.Struct("<q4dB")
+F_FB = struct.Struct("<q4d4d4B4B4i")
+F_TRUTH = struct.Struct("<q4d")
+LEVELS = ("debug", "info", "warning", "error", "fatal")
+
+
+class ProcessRunLogger:
+    """Control-process side. Construct with `open_process_run_log`."""
+
+    def __init__(self, proc: subprocess.Popen, ring: Ring, path: Path) -> None:
+        self.proc, self.ring, self.path = proc, ring, path
+        self._summary: dict | None = None
+        self._closed: LogSummary | None = None
+
+    # -- the hot path: one pack_into each ---------------------------------------------------------
+    def can(self, t_ns: int, can_id: int, data: bytes, tx: bool, bus_t_ns: int | None = None) -> None:
+        self.ring.put(T_CAN, F_CAN, t_ns, can_id, tx, len(data), -1 if bus_t_ns is None else bus_t_ns, data)
+
+    def cycle(self, t_ns: int, values: tuple) -> None:
+        self.ring.put(T_CYCLE, F_CYCLE, t_ns, *values)
+
+    def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
+        self.ring.put(T_CMD, F_CMD, t_ns, *torques_nm, counter)
+
+    def wheel_feedback(self, t_ns: int, angles_rad, velocities_rad_s, counters, status, age_cycles) -> None:
+        self.ring.put(T_FB, F_FB, t_ns, *angles_rad, *velocities_rad_s, *(c & 0xFF for c in counters),
+                      *(s & 0xFF for s in status), *(max(-(1 << 31), min(a, (1 << 31) - 1)) for a in age_cycles))
+
+    def truth(self, t_ns: int, t_s: float, x: float, y: float, phi: float) -> None:
+        self.ring.put(T_TRUTH, F_TRUTH, t_ns, t_s, x, y, phi)
+
+    def event(self, t_ns: int, level: str, message: str, **fields: Any) -> None:
+        blob = json.dumps({"t": t_ns, "l": level, "m": message, "f": fields}, default=str).encode()
+        self.ring.put_bytes(T_EVENT, blob)
+
+    # -- control ----------------------------------------------------------------------------------
+    def set_summary(self, summary: dict) -> None:
+        self._summary = summary
+
+    @property
+    def dropped(self) -> int:
+        """Records the control loop could not put in the ring (it was full)."""
+        return self._final_dropped if self._closed is not None else self.ring.dropped
+
+    def close(self, timeout_s: float = 60.0) -> LogSummary:
+        if self._closed is not None:
+            return self._closed
+        p = self.proc
+        try:
+            msg = {"cmd": "close", "summary": self._summary, "ring_dropped": self.ring.dropped}
+            p.stdin.write(json.dumps(msg, default=str) + "\n")
+            p.stdin.flush()
+            line = _readline(p, timeout_s)
+            info = json.loads(line) if line else {}
+        except (OSError, ValueError, BrokenPipeError) as e:
+            info = {"error": f"log writer process failed: {e}"}
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+        self._final_dropped = self.ring.dropped
+        self.ring.close(unlink=True)
+        self._closed = LogSummary(Path(info.get("path", self.path)), int(info.get("messages_written", 0)),
+                                  int(info.get("dropped", 0)), int(info.get("bytes", 0)),
+                                  dict(info.get("counts", {})), info.get("error"))
+        return self._closed
+
+
+def _readline(p: subprocess.Popen, timeout_s: float) -> str:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        r, _, _ = select.select([p.stdout], [], [], 0.1)
+        if r:
+            return p.stdout.readline()
+        if p.poll() is not None:
+            return p.stdout.readline()
+    raise LogError(f"log writer process did not answer within {timeout_s:g} s")
+
+
+def open_process_run_log(log_dir: Path, scenario: str, controller: str, *, mode: str, config: dict,
+                         attachments: Mapping[str, bytes], has_nn: bool | None = None,
+                         rerun_url: str | None = None, slots: int = 1 << 15) -> ProcessRunLogger:
+    """Start the writer process, create the MCAP file there, and return the control-side logger."""
+    ring = Ring.create(slots=slots)
+    req = {"log_dir": str(log_dir), "scenario": scenario, "controller": controller, "mode": mode,
+           "config": config, "has_nn": has_nn, "rerun_url": rerun_url,
+           "attachments": {k: base64.b64encode(v).decode() for k, v in attachments.items()}}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "mwov_hil.log.process_writer", ring.path],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+                            start_new_session=True)  # Ctrl-C is the controller's to handle, not the writer's
+    try:
+        proc.stdin.write(json.dumps(req, default=str) + "\n")
+        proc.stdin.flush()
+        line = _readline(proc, 60.0)
+        info = json.loads(line) if line else {}
+    except (OSError, ValueError) as e:
+        proc.kill()
+        ring.close(unlink=True)
+        raise LogError(f"cannot start the log writer process: {e}") from None
+    if "error" in info or "path" not in info:
+        proc.wait(5)
+        ring.close(unlink=True)
+        raise LogError(info.get("error", "log writer process exited without creating a file"))
+    return ProcessRunLogger(proc, ring, Path(info["path"]))

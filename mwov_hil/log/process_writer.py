@@ -1,0 +1,105 @@
+"""`python -m mwov_hil.log.process_writer RING`: drain the ring into a RunLogger (see process_logger)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import select
+import signal
+import sys
+import time
+from pathlib import Path
+
+from mwov_hil.log.errors import LogError
+from mwov_hil.log.process_logger import F_CAN, F_CMD, F_CYCLE, F_FB, F_TRUTH, T_CAN, T_CMD, T_CYCLE, T_EVENT, T_FB, T_TRUTH
+from mwov_hil.log.ring import Ring
+
+
+def _reply(obj: dict) -> None:
+    sys.stdout.write(json.dumps(obj, default=str) + "\n")
+    sys.stdout.flush()
+
+
+def drain(ring: Ring, log, limit: int = 20_000) -> int:
+    mm = ring.mm
+    recs = ring.take(limit)
+    for rtype, off in recs:
+        if rtype == T_CAN:
+            t, cid, tx, n, bt, data = F_CAN.unpack_from(mm, off)
+            log.can(t, cid, data[:n], bool(tx), None if bt < 0 else bt)
+        elif rtype == T_CYCLE:
+            v = F_CYCLE.unpack_from(mm, off)
+            log.cycle(v[0], v[1:])
+        elif rtype == T_CMD:
+            v = F_CMD.unpack_from(mm, off)
+            log.wheel_command(v[0], v[1:5], v[5])
+        elif rtype == T_FB:
+            v = F_FB.unpack_from(mm, off)
+            log.wheel_feedback(v[0], v[1:5], v[5:9], v[9:13], v[13:17], v[17:21])
+        elif rtype == T_TRUTH:
+            t, ts, x, y, phi = F_TRUTH.unpack_from(mm, off)
+            log.truth(t, ts, x, y, phi)
+        elif rtype == T_EVENT:
+            try:
+                e = json.loads(ring.read_bytes(off))
+                log.event(int(e["t"]), e["l"], e["m"], **e.get("f", {}))
+            except (ValueError, KeyError, TypeError):
+                pass
+    ring.release()
+    return len(recs)
+
+
+def main() -> int:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the controller decides when the log closes
+    from mwov_hil.log.writer import open_run_log
+
+    ring = Ring.attach(sys.argv[1])
+    req = json.loads(sys.stdin.readline())
+    live = None
+    if req.get("rerun_url"):
+        from mwov_hil.log.rerun_live import RerunLive
+
+        live = RerunLive(url=req["rerun_url"])
+    try:
+        log = open_run_log(Path(req["log_dir"]), req["scenario"], req["controller"], mode=req["mode"],
+                           config=req["config"], has_nn=req.get("has_nn"), live=live,
+                           attachments={k: base64.b64decode(v) for k, v in req["attachments"].items()})
+    except (LogError, OSError) as e:
+        _reply({"error": str(e)})
+        return 2
+    _reply({"path": str(log.path)})
+    parent = os.getppid()
+    summary, ring_dropped = None, 0
+    while True:
+        n = drain(ring, log)
+        if select.select([sys.stdin], [], [], 0)[0]:
+            line = sys.stdin.readline()
+            if not line:  # the controller closed the pipe without saying close: it died
+                break
+            msg = json.loads(line)
+            if msg.get("cmd") == "close":
+                summary, ring_dropped = msg.get("summary"), int(msg.get("ring_dropped", 0))
+                break
+        if os.getppid() != parent:  # the controller was killed: finish what it handed us
+            break
+        if n == 0:
+            time.sleep(0.002)
+    while drain(ring, log):
+        pass
+    ring_dropped = max(ring_dropped, ring.dropped)
+    if ring_dropped:
+        log.event(time.time_ns(), "warning", f"log ring full: {ring_dropped} record(s) dropped by the control loop")
+    if summary is None:
+        summary = {"stopped_by": "controller process died; log finalised by the writer process"}
+    summary["log_ring_dropped"] = ring_dropped
+    log.set_summary(summary)
+    res = log.close()
+    ring.close()
+    _reply({"path": str(res.path), "messages_written": res.messages_written, "dropped": res.dropped + ring_dropped,
+            "bytes": res.bytes, "counts": res.counts, "error": res.error})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,336 @@
+"""One run's MCAP file: naming, schemas and channels, metadata, attachments, and synchronous writes.
+
+`RunFile` is not thread-safe and does no queueing: `RunLogger` (writer.py) calls it from its writer
+thread, `log_sim_result` (sim_log.py) calls it directly after an offline run.
+
+Crash behaviour: the file is written through an unbuffered file descriptor (no Python buffer to
+lose), in zstd chunks that `flush()` closes; the caller flushes every `flush_interval_s`, so a
+SIGKILL loses at most the messages of the unfinished chunk (and the writer's queue).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import struct
+import time
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from mcap.records import MessageIndex
+from mcap.writer import CompressionType, IndexType, Writer
+
+from mwov_hil.log import channels as ch
+from mwov_hil.log import metadata as md
+from mwov_hil.log import schemas
+from mwov_hil.log.errors import LogError
+from mwov_hil.log.records import CYCLE_INDEX
+
+_T, _RX, _RY, _RP = CYCLE_INDEX["t_s"], CYCLE_INDEX["ref_x"], CYCLE_INDEX["ref_y"], CYCLE_INDEX["ref_phi"]
+_EX, _EY, _EP = CYCLE_INDEX["est_x"], CYCLE_INDEX["est_y"], CYCLE_INDEX["est_phi"]
+
+#: chunks are closed by time (flush), not size; the size limit only bounds a backlog burst
+CHUNK_SIZE = 4 << 20
+#: all indexes, including the per-chunk MessageIndex records, although those are ~16 B per message
+#: uncompressed (about a third of the file): `rerun mcap convert --recover` drops every chunk of a
+#: torn file that is not followed by its message indexes (it takes them as the sign of a complete chunk)
+INDEX_TYPES = IndexType.ALL
+
+_MEDIA_TYPES = {".dbc": "text/plain", ".toml": "application/toml", ".json": "application/json",
+                ".txt": "text/plain", ".csv": "text/csv", ".yaml": "application/yaml", ".yml": "application/yaml"}
+
+
+class Unbuffered:
+    """A file object for mcap.Writer that writes straight to the fd (LIBRARY-NOTES §1).
+
+    A plain `open()` keeps up to 8 KiB in Python's BufferedWriter, which a SIGKILL loses (even the
+    header); `open(buffering=0)` does not help because mcap re-wraps raw files in a BufferedWriter.
+    """
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.pos = 0
+
+    def write(self, b: bytes) -> int:
+        view = memoryview(b)
+        while view:
+            n = os.write(self.fd, view)
+            view = view[n:]
+            self.pos += n
+        return len(b)
+
+    def tell(self) -> int:
+        return self.pos
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
+
+
+def sanitise(name: str, limit: int = 60) -> str:
+    s = re.sub(r"\.{2,}", ".", re.sub(r"[^A-Za-z0-9._-]+", "-", str(name))).strip("-.")
+    return s[:limit] or "unnamed"
+
+
+def utc_stamp(t_ns: int) -> str:
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(t_ns / 1e9))
+
+
+def create_log_path(log_dir: Path, scenario: str, controller: str, t_ns: int) -> tuple[Path, int]:
+    """Create `<UTC>_<scenario>_<controller>[-n].mcap` exclusively (O_EXCL: never overwrite, no race)."""
+    log_dir = Path(log_dir)
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise LogError(f"cannot create log directory {log_dir}: {e.strerror}") from None
+    stem = f"{utc_stamp(t_ns)}_{sanitise(scenario)}_{sanitise(controller)}"
+    for n in range(10000):
+        p = log_dir / (f"{stem}.mcap" if n == 0 else f"{stem}-{n}.mcap")
+        try:
+            return p, os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            continue
+        except OSError as e:
+            raise LogError(f"cannot create log file {p}: {e.strerror}") from None
+    raise LogError(f"cannot create a log file in {log_dir}: 10000 files named {stem}*")
+
+
+def event_text(message: str, fields: Mapping[str, Any]) -> str:
+    """foxglove.Log has no key/value fields: append them as ` | {json}` (readers split on the last ` | `)."""
+    if not fields:
+        return message
+    return f"{message} | {json.dumps(md._jsonable(dict(fields)), sort_keys=True)}"
+
+
+#: the mcap release `fast_add_message` was written against (it reproduces that Writer's bytes exactly)
+FAST_PATH_MCAP = "1.6.0"
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # Message record: opcode 0x05, length, channel, sequence, log, publish time
+
+
+def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
+    """`w.add_message` without its per-message Message object and field-by-field writes.
+
+    mcap 1.6.0's add_message costs ~3.3 us per message, the largest part of the writer thread's
+    time at 1 kHz; this closure does the same bookkeeping (chunk buffer, message index, chunk and
+    file statistics, size-triggered chunk close) with one struct.pack, ~1.8 us. It reaches into the
+    Writer's private state, so it is used only with FAST_PATH_MCAP; tests check that it writes the same
+    bytes as add_message. Any other mcap version gets the public add_message.
+    """
+    try:
+        version = importlib_metadata.version("mcap")
+        cb = w._Writer__chunk_builder  # type: ignore[attr-defined]
+        st = w._Writer__statistics  # type: ignore[attr-defined]
+        finalize = w._Writer__finalize_chunk  # type: ignore[attr-defined]
+        rw = cb.record_writer
+        _ = rw._buffer
+    except Exception:
+        return w.add_message
+    if version != FAST_PATH_MCAP:
+        return w.add_message
+    indices, counts, pack = cb.message_indices, st.channel_message_counts, _MSG_HEAD.pack
+
+    def add(channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
+        buf = rw._buffer  # replaced by a new BytesIO whenever a chunk is closed
+        off = buf.tell()
+        buf.write(pack(5, 22 + len(data), channel_id, 0, log_time, publish_time))
+        buf.write(data)
+        mi = indices.get(channel_id)
+        if mi is None:
+            mi = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        mi.records.append((log_time, off))
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        cb.num_messages += 1
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        counts[channel_id] += 1
+        st.message_count += 1
+        if buf.tell() > chunk_size:
+            finalize()
+
+    return add
+
+
+class RunFile:
+    """The MCAP writer of one run with all channels registered."""
+
+    def __init__(self, path: Path, fd: int, *, start_ns: int, fast: bool = True) -> None:
+        from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+        from foxglove_schemas_protobuf.Log_pb2 import Log
+        from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+
+        self.path = Path(path)
+        self.start_ns = start_ns
+        self._stream = Unbuffered(fd)
+        self._w = Writer(self._stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD, index_types=INDEX_TYPES)
+        self._w.start(profile=ch.PROFILE, library="mwov-hil")
+        sids: dict[str, int] = {}
+        fox = {"foxglove.PoseInFrame": PoseInFrame, "foxglove.FrameTransform": FrameTransform, "foxglove.Log": Log}
+        for name in dict.fromkeys(ch.CHANNELS.values()):
+            data = schemas.HIL_SCHEMA_DATA if name.startswith("hil.") else schemas.foxglove_schema_data(fox[name])
+            sids[name] = self._w.register_schema(name=name, encoding="protobuf", data=data)
+        chan_meta = {
+            ch.CONTROL: {"publish_time": "controller time t_s in ns"},
+            ch.POSE_REFERENCE: {"publish_time": "controller time t_s in ns", "rate_hz": str(ch.POSE_RATE_HZ)},
+            ch.POSE_ESTIMATE: {"publish_time": "controller time t_s in ns", "rate_hz": str(ch.POSE_RATE_HZ)},
+            ch.POSE_TRUTH: {"publish_time": "controller time t_s in ns"},
+            ch.TF: {"publish_time": "controller time t_s in ns", "rate_hz": str(ch.POSE_RATE_HZ)},
+            ch.CAN_TX: {"publish_time": "bus timestamp in ns (log time if the bus gave none)"},
+            ch.CAN_RX: {"publish_time": "bus timestamp in ns (log time if the bus gave none)"},
+        }
+        self.cid = {t: self._w.register_channel(t, "protobuf", sids[s], chan_meta.get(t, {})) for t, s in ch.CHANNELS.items()}
+        self.counts: dict[str, int] = dict.fromkeys(ch.CHANNELS, 0)
+        self.messages_written = 0
+        self._pose = PoseInFrame()
+        self._pose.frame_id = ch.ODOM_FRAME
+        self._tf = FrameTransform()
+        self._tf.parent_frame_id = ch.ODOM_FRAME
+        self._tf.child_frame_id = ch.BASE_FRAME
+        self._log = Log()
+        self._log.name = "mwov-hil"
+        self._pose_bucket = -1  # 100 Hz decimation of poses derived from cycles, by controller time
+        self._tf_bucket = -1
+        self._truth_seen = False
+        self._add = fast_add_message(self._w, CHUNK_SIZE) if fast else self._w.add_message
+        self._finished = False
+
+    # --- records written once -------------------------------------------------------------------
+    def write_metadata(self, name: str, values: Mapping[str, Any]) -> None:
+        self._w.add_metadata(name, md.encode(values))
+
+    def write_attachment(self, name: str, data: bytes, t_ns: int) -> None:
+        media = _MEDIA_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
+        self._w.add_attachment(create_time=t_ns, log_time=t_ns, name=name, media_type=media, data=bytes(data))
+
+    # --- messages ---------------------------------------------------------------------------------
+    def _put(self, topic: str, t_ns: int, data: bytes, pub_ns: int) -> None:
+        self._add(self.cid[topic], t_ns, data, pub_ns)
+        self.counts[topic] += 1
+        self.messages_written += 1
+
+    def can(self, t_ns: int, can_id: int, data: bytes, tx: bool, bus_t_ns: int | None) -> None:
+        b = bus_t_ns if bus_t_ns is not None else t_ns
+        self._put(ch.CAN_TX if tx else ch.CAN_RX, t_ns,
+                  schemas.encode_can(b, can_id, can_id > 0x7FF, bool(tx), bytes(data)), b)
+
+    def cycle(self, t_ns: int, values: Sequence[float]) -> None:
+        t_s = float(values[_T])
+        pub = _ns(t_s)
+        self._put(ch.CONTROL, t_ns, schemas.CONTROL.encode(values), pub)
+        bucket = _bucket(t_s)
+        if bucket != self._pose_bucket:
+            self._pose_bucket = bucket
+            self._put(ch.POSE_REFERENCE, t_ns, self._pose_bytes(t_ns, values[_RX], values[_RY], values[_RP]), pub)
+            self._put(ch.POSE_ESTIMATE, t_ns, self._pose_bytes(t_ns, values[_EX], values[_EY], values[_EP]), pub)
+            if not self._truth_seen and bucket != self._tf_bucket:
+                self._tf_bucket = bucket
+                self._put(ch.TF, t_ns, self._tf_bytes(t_ns, values[_EX], values[_EY], values[_EP]), pub)
+
+    def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
+        self._put(ch.WHEELS_COMMAND, t_ns, schemas.WHEEL_COMMAND.encode((*torques_nm, int(counter) & 0xFFFFFFFF)), t_ns)
+
+    def wheel_feedback(self, t_ns: int, angles_rad: Sequence[float], velocities_rad_s: Sequence[float],
+                       counters: Any, status: Any, age_cycles: Any) -> None:
+        flat = (*angles_rad, *velocities_rad_s, *_four_u32(counters), *_four_u32(status), *_four_i32(age_cycles))
+        self._put(ch.WHEELS_FEEDBACK, t_ns, schemas.WHEEL_FEEDBACK.encode(flat), t_ns)
+
+    def truth(self, t_ns: int, t_s: float, x: float, y: float, phi: float) -> None:
+        pub = _ns(t_s)
+        self._truth_seen = True
+        self._put(ch.POSE_TRUTH, t_ns, self._pose_bytes(t_ns, x, y, phi), pub)
+        bucket = _bucket(t_s)
+        if bucket != self._tf_bucket:
+            self._tf_bucket = bucket
+            self._put(ch.TF, t_ns, self._tf_bytes(t_ns, x, y, phi), pub)
+
+    def event(self, t_ns: int, level: str, message: str, fields: Mapping[str, Any] | None = None) -> None:
+        m = self._log
+        m.timestamp.seconds, m.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
+        m.level = ch.LOG_LEVELS.get(str(level).lower(), 0)
+        m.message = event_text(str(message), fields or {})
+        self._put(ch.EVENTS, t_ns, m.SerializeToString(), t_ns)
+
+    def _pose_bytes(self, t_ns: int, x: float, y: float, phi: float) -> bytes:
+        m = self._pose
+        m.timestamp.seconds, m.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
+        p = m.pose.position
+        p.x, p.y = x, y
+        o = m.pose.orientation
+        o.z, o.w = math.sin(phi * 0.5), math.cos(phi * 0.5)
+        return m.SerializeToString()
+
+    def _tf_bytes(self, t_ns: int, x: float, y: float, phi: float) -> bytes:
+        m = self._tf
+        m.timestamp.seconds, m.timestamp.nanos = divmod(int(t_ns), 1_000_000_000)
+        m.translation.x, m.translation.y = x, y
+        m.rotation.z, m.rotation.w = math.sin(phi * 0.5), math.cos(phi * 0.5)
+        return m.SerializeToString()
+
+    # --- raw pre-encoded messages (vectorised offline logging) ------------------------------------
+    def put_encoded(self, topic: str, t_ns: int, data: bytes, pub_ns: int) -> None:
+        self._put(topic, t_ns, data, pub_ns)
+
+    # --- life cycle -------------------------------------------------------------------------------
+    def flush(self) -> None:
+        """Close the current chunk and hand it to the OS (survives SIGKILL; no fsync: not power loss)."""
+        self._w.flush()
+
+    def finish(self) -> int:
+        """Write the summary section and footer and close the fd; returns the file size in bytes."""
+        if self._finished:
+            return self._stream.pos
+        self._finished = True
+        try:
+            self._w.finish()
+        finally:
+            self._stream.close()
+        return self._stream.pos
+
+    def abandon(self) -> None:
+        """Close the fd without a footer (after a write error): `mwov-hil recover` can still read it."""
+        self._finished = True
+        self._stream.close()
+
+
+def _ns(t_s: float) -> int:
+    try:
+        return max(0, int(round(t_s * 1e9)))
+    except (ValueError, OverflowError):
+        return 0
+
+
+def _bucket(t_s: float) -> int:
+    try:
+        return int(math.floor(t_s * ch.POSE_RATE_HZ + 1e-6))
+    except (ValueError, OverflowError):
+        return -2
+
+
+def _four_u32(v: Any) -> tuple[int, int, int, int]:
+    if isinstance(v, (int, float)) or (hasattr(v, "ndim") and v.ndim == 0):
+        x = int(v) & 0xFFFFFFFF
+        return (x, x, x, x)
+    a, b, c, d = v
+    return (int(a) & 0xFFFFFFFF, int(b) & 0xFFFFFFFF, int(c) & 0xFFFFFFFF, int(d) & 0xFFFFFFFF)
+
+
+def _four_i32(v: Any) -> tuple[int, int, int, int]:
+    if isinstance(v, (int, float)) or (hasattr(v, "ndim") and v.ndim == 0):
+        return (_i32(v),) * 4  # type: ignore[return-value]
+    a, b, c, d = v
+    return (_i32(a), _i32(b), _i32(c), _i32(d))
+
+
+def _i32(x: Any) -> int:
+    return max(-(1 << 31), min((1 << 31) - 1, int(x)))

@@ -1,0 +1,270 @@
+"""Protobuf schemas of the run log, built in code (no protoc), and fast fixed-layout codecs for them.
+
+The `hil.*` messages are declared with `descriptor_pb2` so the MCAP schema record is a real
+FileDescriptorSet that Foxglove, `rerun mcap convert` and `mcap_protobuf` decode by reflection.
+
+Why hand-written encoders: the writer thread serialises ~8,000 messages a second at 1 kHz. Every
+`hil.*` message here has a fixed byte layout (all fields always written, repeated fields packed with
+a fixed count), so encoding is one `struct.pack` (plus a byte permutation that puts the field tags
+in place) and decoding many messages is one numpy gather. Writing every field, zeros included, is
+valid protobuf (proto3 parsers accept explicitly encoded defaults); tests check that the generated
+classes parse these bytes to the same values.
+"""
+
+from __future__ import annotations
+
+import re
+import struct
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from mwov_hil.log.records import CYCLE_FIELDS
+
+FDP = descriptor_pb2.FieldDescriptorProto
+PACKAGE = "hil"
+PROTO_FILE = "mwov_hil/hil_log.proto"
+
+# kind -> (struct code, size in bytes, protobuf type, wire type of a scalar, numpy dtype)
+_KINDS: dict[str, tuple[str, int, int, int, str]] = {
+    "double": ("d", 8, FDP.TYPE_DOUBLE, 1, "<f8"),
+    "fixed64": ("Q", 8, FDP.TYPE_FIXED64, 1, "<u8"),
+    "fixed32": ("I", 4, FDP.TYPE_FIXED32, 5, "<u4"),
+    "sfixed32": ("i", 4, FDP.TYPE_SFIXED32, 5, "<i4"),
+    "bool": ("?", 1, FDP.TYPE_BOOL, 0, "u1"),
+}
+
+
+def _varint(v: int) -> bytes:
+    out = bytearray()
+    while True:
+        b = v & 0x7F
+        v >>= 7
+        if v:
+            out.append(b | 0x80)
+        else:
+            out.append(b)
+            return bytes(out)
+
+
+@dataclass(frozen=True)
+class Field:
+    name: str
+    kind: str  # a key of _KINDS
+    count: int = 0  # 0: scalar; n: packed repeated field that always holds n values
+    comment: str = ""
+
+
+class FixedLayout:
+    """A protobuf message whose fields are all fixed-size and always present.
+
+    `encode(flat)` takes the field values flattened in field order (scalars as one value, repeated
+    fields as `count` values) and returns the protobuf bytes; `decode_rows(u8)` turns a (k, size)
+    uint8 matrix of k such messages into one array per field.
+    """
+
+    def __init__(self, name: str, fields: Sequence[Field]) -> None:
+        self.name = name
+        self.full_name = f"{PACKAGE}.{name}"
+        self.fields = tuple(fields)
+        codes, tags = "<", b""
+        tag_pos: list[int] = []
+        val_pos: list[int] = []  # byte positions in the message of the packed value bytes, in order
+        self.field_slices: dict[str, tuple[int, int, str, int]] = {}  # name -> (first value byte, n bytes, dtype, count)
+        pos = 0
+        nval = 0
+        for number, f in enumerate(self.fields, start=1):
+            code, size, _, wire, _ = _KINDS[f.kind]
+            if f.count:
+                t = _varint(number << 3 | 2) + _varint(size * f.count)
+                codes += f"{f.count}{code}"
+                nbytes = size * f.count
+            else:
+                t = _varint(number << 3 | wire)
+                codes += code
+                nbytes = size
+            tag_pos += range(pos, pos + len(t))
+            tags += t
+            pos += len(t)
+            self.field_slices[f.name] = (len(val_pos), nbytes, _KINDS[f.kind][4], f.count)
+            val_pos += range(pos, pos + nbytes)
+            pos += nbytes
+            nval += f.count or 1
+        self.size = pos
+        self.n_values = nval
+        self.values_struct = struct.Struct(codes)
+        self.tag_bytes = tags
+        self.tag_pos = np.array(tag_pos, dtype=np.intp)
+        self.val_pos = np.array(val_pos, dtype=np.intp)
+        self._tag_arr = np.frombuffer(tags, dtype=np.uint8)
+        # encode: message byte j comes from (packed values + tags)[perm[j]]
+        perm = np.empty(self.size, dtype=np.intp)
+        perm[self.val_pos] = np.arange(len(val_pos))
+        perm[self.tag_pos] = len(val_pos) + np.arange(len(tags))
+        self._perm = perm
+        self._pack = self.values_struct.pack
+        # one row = one message: the tag bytes (gathered) and every value at its byte offset
+        vdts = _struct_codes_to_dtypes(self.values_struct.format)
+        names, formats, offsets = [], [], []
+        vi = 0
+        for f in self.fields:
+            start = self.field_slices[f.name][0]
+            for j in range(f.count or 1):
+                names.append(f"v{vi}")
+                formats.append(vdts[vi])
+                offsets.append(int(self.val_pos[start]) + j * np.dtype(vdts[vi]).itemsize)
+                vi += 1
+        ntag = len(self.tag_bytes)
+        self._row_dtype = np.dtype({"names": names + [f"t{j}" for j in range(ntag)],
+                                    "formats": formats + [np.uint8] * ntag,
+                                    "offsets": offsets + [int(p) for p in self.tag_pos], "itemsize": self.size})
+
+    def encode(self, flat: Sequence[Any]) -> bytes:
+        return np.frombuffer(self._pack(*flat) + self.tag_bytes, dtype=np.uint8)[self._perm].tobytes()
+
+    def encode_rows(self, columns: Sequence[np.ndarray]) -> list[bytes]:
+        """Vectorised encode of many messages: one array per *value* (len n_values), each (k,)."""
+        k = len(columns[0]) if columns else 0
+        rows = np.zeros(k, dtype=self._row_dtype)
+        for j, b in enumerate(self.tag_bytes):
+            rows[f"t{j}"] = b
+        for i, col in enumerate(columns):
+            rows[f"v{i}"] = col
+        blob = rows.tobytes()
+        s = self.size
+        return [blob[i * s:(i + 1) * s] for i in range(k)]
+
+    def rows_ok(self, u8: np.ndarray) -> bool:
+        """True if every row of the (k, size) matrix carries exactly this layout's tags."""
+        return u8.ndim == 2 and u8.shape[1] == self.size and bool((u8[:, self.tag_pos] == self._tag_arr).all())
+
+    def decode_rows(self, u8: np.ndarray) -> dict[str, np.ndarray]:
+        vals = u8[:, self.val_pos]
+        out: dict[str, np.ndarray] = {}
+        for name, (start, nbytes, dt, count) in self.field_slices.items():
+            a = np.ascontiguousarray(vals[:, start:start + nbytes]).view(dt)
+            out[name] = a.reshape(len(u8), count) if count else a.reshape(len(u8))
+        return out
+
+    def descriptor(self) -> descriptor_pb2.DescriptorProto:
+        m = descriptor_pb2.DescriptorProto(name=self.name)
+        for number, f in enumerate(self.fields, start=1):
+            m.field.add(name=f.name, number=number, type=_KINDS[f.kind][2],
+                        label=FDP.LABEL_REPEATED if f.count else FDP.LABEL_OPTIONAL)
+        return m
+
+
+def _struct_codes_to_dtypes(fmt: str) -> list[str]:
+    m = {"d": "<f8", "Q": "<u8", "I": "<u4", "i": "<i4", "?": "u1"}
+    out: list[str] = []
+    for n, c in re.findall(r"(\d*)([dQIi?])", fmt):
+        out += [m[c]] * int(n or 1)
+    return out
+
+
+def _cycle_fields() -> list[Field]:
+    """Group CYCLE_FIELDS into repeated fields: name1..name4 -> name[4], name_x/_y/_phi -> name[3]."""
+    out: list[Field] = []
+    names = list(CYCLE_FIELDS)
+    i = 0
+    while i < len(names):
+        n = names[i]
+        if n.endswith("1") and names[i:i + 4] == [n[:-1] + str(k) for k in range(1, 5)]:
+            out.append(Field(n[:-1], "double", 4))
+            i += 4
+        elif n.endswith("_x") and names[i:i + 3] == [n[:-2] + a for a in ("_x", "_y", "_phi")]:
+            out.append(Field(n[:-2], "double", 3))
+            i += 3
+        else:
+            out.append(Field(n, "double"))
+            i += 1
+    return out
+
+
+CONTROL = FixedLayout("ControlCycle", _cycle_fields())
+WHEEL_COMMAND = FixedLayout("WheelCommand", [
+    Field("torque_nm", "double", 4, "commanded torque per wheel 1..4 after the guard, N m"),
+    Field("counter", "fixed32", 0, "rolling counter of the command frame"),
+])
+WHEEL_FEEDBACK = FixedLayout("WheelFeedback", [
+    Field("angle_rad", "double", 4),
+    Field("velocity_rad_s", "double", 4),
+    Field("counter", "fixed32", 4, "rolling counter of each wheel's last feedback frame"),
+    Field("status", "fixed32", 4, "driver status word per wheel"),
+    Field("age_cycles", "sfixed32", 4, "control cycles since each wheel's last fresh frame (-1: none yet)"),
+])
+assert CONTROL.n_values == len(CYCLE_FIELDS)
+
+# CanFrame: a fixed 20-byte head then the data bytes (the only variable part):
+# 1 bus_t_ns fixed64 | 2 id fixed32 | 3 extended bool | 4 tx bool | 5 data bytes
+_CAN_HEAD = struct.Struct("<BQBIBBBBB")
+CAN_HEAD_SIZE = _CAN_HEAD.size + 1  # + one-byte length of data (CAN FD's 64 bytes still fit)
+
+
+def encode_can(bus_t_ns: int, can_id: int, extended: bool, tx: bool, data: bytes) -> bytes:
+    n = len(data)
+    if n < 128:
+        return _CAN_HEAD.pack(0x09, bus_t_ns, 0x15, can_id, 0x18, extended, 0x20, tx, 0x2A) + bytes((n,)) + data
+    return _CAN_HEAD.pack(0x09, bus_t_ns, 0x15, can_id, 0x18, extended, 0x20, tx, 0x2A) + _varint(n) + data
+
+
+def decode_can(b: bytes) -> tuple[int, int, bool, bool, bytes]:
+    """(bus_t_ns, id, extended, tx, data) of a CanFrame written by `encode_can`; else via protobuf."""
+    if len(b) >= CAN_HEAD_SIZE and b[0] == 0x09 and b[9] == 0x15 and b[14] == 0x18 and b[16] == 0x20 and b[18] == 0x2A \
+            and b[19] < 128 and len(b) == CAN_HEAD_SIZE + b[19]:
+        _, t, _, cid, _, ext, _, tx, _ = _CAN_HEAD.unpack_from(b)
+        return t, cid, bool(ext), bool(tx), b[CAN_HEAD_SIZE:]
+    m = CLASSES["CanFrame"].FromString(b)
+    return m.bus_t_ns, m.id, m.extended, m.tx, m.data
+
+
+def _can_descriptor() -> descriptor_pb2.DescriptorProto:
+    m = descriptor_pb2.DescriptorProto(name="CanFrame")
+    for number, (name, typ) in enumerate([("bus_t_ns", FDP.TYPE_FIXED64), ("id", FDP.TYPE_FIXED32),
+                                          ("extended", FDP.TYPE_BOOL), ("tx", FDP.TYPE_BOOL),
+                                          ("data", FDP.TYPE_BYTES)], start=1):
+        m.field.add(name=name, number=number, type=typ, label=FDP.LABEL_OPTIONAL)
+    return m
+
+
+def _file() -> descriptor_pb2.FileDescriptorProto:
+    fdp = descriptor_pb2.FileDescriptorProto(name=PROTO_FILE, package=PACKAGE, syntax="proto3")
+    fdp.message_type.append(_can_descriptor())
+    for lay in (CONTROL, WHEEL_COMMAND, WHEEL_FEEDBACK):
+        fdp.message_type.append(lay.descriptor())
+    return fdp
+
+
+FILE_PROTO = _file()
+#: serialised FileDescriptorSet: the schema data of every hil.* channel
+HIL_SCHEMA_DATA: bytes = descriptor_pb2.FileDescriptorSet(file=[FILE_PROTO]).SerializeToString()
+_POOL = descriptor_pool.DescriptorPool()
+_POOL.Add(FILE_PROTO)
+#: generated message classes (for decoding in tests and as the slow fallback)
+CLASSES: dict[str, Any] = {
+    m.name: message_factory.GetMessageClass(_POOL.FindMessageTypeByName(f"{PACKAGE}.{m.name}"))
+    for m in FILE_PROTO.message_type
+}
+
+
+def foxglove_schema_data(message_class: Any) -> bytes:
+    """FileDescriptorSet (with dependencies) of a foxglove_schemas_protobuf message class."""
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    return build_file_descriptor_set(message_class).SerializeToString()
+
+
+def proto_text() -> str:
+    """The hil.* schemas as .proto text (for docs/logging.md and humans)."""
+    names = {v[2]: k for k, v in _KINDS.items()}
+    names[FDP.TYPE_BYTES] = "bytes"
+    lines = ['syntax = "proto3";', f"package {PACKAGE};", ""]
+    for m in FILE_PROTO.message_type:
+        lines.append(f"message {m.name} {{")
+        for f in m.field:
+            rep = "repeated " if f.label == FDP.LABEL_REPEATED else ""
+            lines.append(f"  {rep}{names[f.type]} {f.name} = {f.number};")
+        lines.append("}")
+    return "\n".join(lines)

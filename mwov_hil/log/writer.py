@@ -1,0 +1,357 @@
+"""`RunLogger`: the 1 kHz control thread hands records to a bounded queue; a writer thread writes MCAP.
+
+Hot path (control thread): every logging method only appends a tuple to a `collections.deque` after a
+length check (~0.3 us) and never blocks, serialises, allocates buffers or takes a lock. When the
+queue is full the record is dropped and counted; the writer thread reports drops as a warning on
+/events and in the "summary" metadata.
+
+Writer thread: drains the queue, encodes, writes zstd chunks, and closes a chunk every
+`flush_interval_s` (default 50 ms) through an unbuffered fd, so a SIGKILL loses at most about one
+flush interval plus what is still queued. `close()` (idempotent, safe from a signal handler or a
+`finally:`) stops the thread after it has drained the queue, writes the "summary" metadata and the
+MCAP footer, and returns a `LogSummary`.
+
+Arguments are queued by reference, not copied (copying would cost the control thread): pass tuples
+or arrays the caller does not mutate afterwards.
+"""
+
+from __future__ import annotations
+
+import atexit
+import itertools
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+from mwov_hil import __version__
+from mwov_hil.log import metadata as md
+from mwov_hil.log.errors import LogError
+from mwov_hil.log.run_file import RunFile, create_log_path
+
+if TYPE_CHECKING:
+    from mwov_hil.log.rerun_live import RerunLive
+
+MODES = ("sim", "hil", "hil-lockstep")
+#: ~8 s of the realistic 1 kHz mix (about 8,400 messages/s) before anything is dropped
+DEFAULT_MAX_QUEUE = 1 << 16
+DEFAULT_FLUSH_S = 0.05
+_POLL_S = 0.005  # writer wake-up when idle (2 ms cost ~1 % more CPU and did not lower the loop lateness)
+_YIELD_EVERY = 64  # records between GIL yields while draining a backlog
+
+
+@dataclass
+class LogSummary:
+    path: Path
+    messages_written: int
+    dropped: int
+    bytes: int
+    counts: dict[str, int] = field(default_factory=dict)
+    error: str | None = None
+
+
+def controller_has_nn(controller: str) -> bool:
+    """Fallback when neither the caller nor the config says: our network controllers are nnasmc*."""
+    return str(controller).startswith("nnasmc")
+
+
+def run_metadata(mode: str, start_ns: int, scenario: str, controller: str, has_nn: bool) -> dict[str, Any]:
+    return {
+        "mode": mode,
+        "start_utc": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(start_ns / 1e9)) + f".{start_ns % 10**9 // 1000:06d}Z",
+        "start_ns": start_ns,
+        "scenario": scenario,
+        "controller": controller,
+        "has_nn": bool(has_nn),
+        "mwov_hil": __version__,
+    }
+
+
+def start_run_file(log_dir: Path, scenario: str, controller: str, *, mode: str, config: Mapping[str, Any] | None,
+                   attachments: Mapping[str, bytes] | None, has_nn: bool | None, start_ns: int) -> RunFile:
+    """Create the file and write everything known before the first message: metadata and attachments."""
+    if mode not in MODES:
+        raise LogError(f"unknown log mode {mode!r}; choose from {', '.join(MODES)}")
+    config = dict(config or {})
+    if has_nn is None:
+        has_nn = bool(config["has_nn"]) if "has_nn" in config else controller_has_nn(controller)
+    path, fd = create_log_path(Path(log_dir), scenario, controller, start_ns)
+    rf = RunFile(path, fd, start_ns=start_ns)
+    try:
+        rf.write_metadata("run", run_metadata(mode, start_ns, scenario, controller, has_nn))
+        rf.write_metadata("config", config)
+        rf.write_metadata("versions", md.versions())
+        rf.write_metadata("git", md.git_state())
+        for name, data in (attachments or {}).items():
+            rf.write_attachment(name, data, start_ns)
+    except OSError as e:
+        rf.abandon()
+        raise LogError(f"cannot write log file {path}: {e.strerror}") from None
+    return rf
+
+
+def open_run_log(log_dir: Path, scenario: str, controller: str, *, mode: str, config: dict,
+                 attachments: dict[str, bytes], has_nn: bool | None = None, max_queue: int = DEFAULT_MAX_QUEUE,
+                 flush_interval_s: float = DEFAULT_FLUSH_S, live: "RerunLive | None" = None,
+                 start_ns: int | None = None) -> "RunLogger":
+    """Create `log_dir/<UTC>_<scenario>_<controller>.mcap` and start its writer thread.
+
+    `has_nn` (does the controller have a network, i.e. is its nn_active column meaningful) defaults
+    to `config["has_nn"]`, else to the controller's name. `live` streams the cycles to Rerun from the
+    writer thread. Raises LogError for a bad mode or an unwritable directory.
+    """
+    start = time.time_ns() if start_ns is None else int(start_ns)
+    rf = start_run_file(log_dir, scenario, controller, mode=mode, config=config, attachments=attachments,
+                        has_nn=has_nn, start_ns=start)
+    return RunLogger(rf, max_queue=max_queue, flush_interval_s=flush_interval_s, live=live)
+
+
+class RunLogger:
+    """See the module docstring. Create with `open_run_log`."""
+
+    def __init__(self, run_file: RunFile, *, max_queue: int = DEFAULT_MAX_QUEUE,
+                 flush_interval_s: float = DEFAULT_FLUSH_S, live: "RerunLive | None" = None) -> None:
+        if max_queue < 1:
+            raise LogError(f"max_queue must be >= 1, got {max_queue}")
+        self.path: Path = run_file.path
+        self._file = run_file
+        self._q: deque = deque()
+        self._max = int(max_queue)
+        self._drops = itertools.count()  # next() is atomic under the GIL, `+= 1` is not
+        self._drop_peeks = 0
+        self._dropped_seen = 0
+        self._flush_s = float(flush_interval_s)
+        self._live = live
+        self._summary: dict[str, Any] = {}
+        self._stopping = False  # a plain attribute, not an Event: close() may run inside a signal handler
+        self._result: LogSummary | None = None
+        self._error: str | None = None
+        self._bad = 0
+        self._discarded = 0  # records drained unwritten after a write error
+        self.queue_peak = 0
+        f = run_file
+        # bound methods the control thread puts at the head of each tuple (the writer calls item[0](*item[1:]))
+        self._h_can = f.can
+        self._h_cycle = self._on_cycle if live is not None else f.cycle
+        self._h_cmd = f.wheel_command
+        self._h_fb = f.wheel_feedback
+        self._h_truth = self._on_truth if live is not None else f.truth
+        self._h_event = self._on_event if live is not None else f.event
+        self._thread = threading.Thread(target=self._run, name=f"mcap-writer:{self.path.name}", daemon=True)
+        # daemon so a forgotten close() cannot hang interpreter exit; atexit still finishes the file
+        atexit.register(self._atexit)
+        self._thread.start()
+
+    # ---- hot path: control thread ---------------------------------------------------------------
+    def can(self, t_ns: int, can_id: int, data: bytes, tx: bool, bus_t_ns: int | None = None) -> None:
+        if len(self._q) < self._max:
+            self._q.append((self._h_can, t_ns, can_id, data, tx, bus_t_ns))
+        else:
+            next(self._drops)
+
+    def cycle(self, t_ns: int, values: tuple) -> None:
+        """values: one CYCLE_FIELDS tuple (records.py)."""
+        if len(self._q) < self._max:
+            self._q.append((self._h_cycle, t_ns, values))
+        else:
+            next(self._drops)
+
+    def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
+        if len(self._q) < self._max:
+            self._q.append((self._h_cmd, t_ns, torques_nm, counter))
+        else:
+            next(self._drops)
+
+    def wheel_feedback(self, t_ns: int, angles_rad: Sequence[float], velocities_rad_s: Sequence[float],
+                       counters: Any, status: Any, age_cycles: Any) -> None:
+        """Four wheels in one message; counters/status/age_cycles: 4 ints each (a single int is broadcast)."""
+        if len(self._q) < self._max:
+            self._q.append((self._h_fb, t_ns, angles_rad, velocities_rad_s, counters, status, age_cycles))
+        else:
+            next(self._drops)
+
+    def truth(self, t_ns: int, t_s: float, x: float, y: float, phi: float) -> None:
+        """Ground-truth pose (emulator) valid at controller time t_s."""
+        if len(self._q) < self._max:
+            self._q.append((self._h_truth, t_ns, t_s, x, y, phi))
+        else:
+            next(self._drops)
+
+    def event(self, t_ns: int, level: str, message: str, **fields: Any) -> None:
+        """level: debug/info/warning/error/fatal; fields are appended to the text as JSON."""
+        if len(self._q) < self._max:
+            self._q.append((self._h_event, t_ns, level, message, fields))
+        else:
+            next(self._drops)
+
+    @staticmethod
+    def now_ns() -> int:
+        return time.time_ns()
+
+    # ---- not hot ---------------------------------------------------------------------------------
+    def set_summary(self, summary: dict) -> None:
+        """End-of-run summary (metrics, timing, counters), written as metadata "summary" at close."""
+        self._summary = dict(summary)
+
+    @property
+    def dropped(self) -> int:
+        """Drops counted by the writer thread at its last flush (exact after close())."""
+        return self._result.dropped if self._result is not None else self._dropped_seen
+
+    def close(self, timeout_s: float = 30.0) -> LogSummary:
+        """Drain, write the summary metadata and footer, stop the thread. Idempotent."""
+        if self._result is not None:
+            return self._result
+        self._stopping = True
+        self._max = 0  # records logged after close are counted as drops, never queued
+        if threading.current_thread() is self._thread:
+            return LogSummary(self.path, self._file.messages_written, 0, 0, error="close() called from the writer thread")
+        self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            return LogSummary(self.path, self._file.messages_written, self.dropped, 0,
+                              error=f"writer did not finish within {timeout_s} s")
+        try:
+            atexit.unregister(self._atexit)
+        except Exception:
+            pass
+        assert self._result is not None
+        return self._result
+
+    def __enter__(self) -> "RunLogger":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def _atexit(self) -> None:
+        if self._result is None:
+            self.close()
+
+    # ---- writer thread ---------------------------------------------------------------------------
+    def _peek_drops(self) -> int:
+        """Writer thread only. count() has no getter: next() returns drops + earlier peeks, then counts this one."""
+        n = next(self._drops) - self._drop_peeks
+        self._drop_peeks += 1
+        self._dropped_seen = n
+        return n
+
+    def _on_cycle(self, t_ns: int, values: tuple) -> None:
+        self._file.cycle(t_ns, values)
+        self._live_call("cycle", t_ns, values)
+
+    def _on_truth(self, t_ns: int, t_s: float, x: float, y: float, phi: float) -> None:
+        self._file.truth(t_ns, t_s, x, y, phi)
+        self._live_call("truth", t_s, x, y, phi)
+
+    def _on_event(self, t_ns: int, level: str, message: str, fields: Mapping[str, Any]) -> None:
+        self._file.event(t_ns, level, message, fields)
+        self._live_call("event", t_ns, level, message)
+
+    def _live_call(self, name: str, *args: Any) -> None:
+        live = self._live
+        if live is None:
+            return
+        try:
+            getattr(live, name)(*args)
+        except Exception as e:  # a viewer problem must never stop the log
+            self._live = None
+            self._file.event(time.time_ns(), "warning", "rerun live view stopped", error=f"{type(e).__name__}: {e}")
+
+    def _run(self) -> None:
+        failed = True
+        try:
+            failed = self._loop()
+        except BaseException as e:  # a bug or an unexpected library error: still end with a result
+            self._error = f"writer thread failed: {type(e).__name__}: {e}"
+        finally:
+            self._finish(failed)
+
+    def _loop(self) -> bool:
+        """Drain, write and flush until close(); returns True if writing failed."""
+        f, q = self._file, self._q
+        pop = q.popleft
+        mono = time.monotonic
+        next_flush = mono() + self._flush_s
+        reported = 0
+        failed = False
+        while True:
+            stopping = self._stopping  # read before draining: everything queued before close() gets written
+            if len(q) > self.queue_peak:
+                self.queue_peak = len(q)
+            n = 0
+            while q:
+                item = pop()
+                if failed:
+                    self._discarded += 1
+                    continue
+                try:
+                    item[0](*item[1:])
+                except OSError as e:  # disk full, I/O error: stop writing, keep draining so nothing blocks
+                    failed = True
+                    self._discarded += 1
+                    self._error = f"write failed: {e.strerror or e}"
+                except Exception as e:  # a malformed record from the caller: skip it, say so once
+                    self._bad += 1
+                    if self._bad == 1:
+                        self._note(f, "error", "malformed log record skipped", error=f"{type(e).__name__}: {e}",
+                                   kind=getattr(item[0], "__name__", "?"))
+                n += 1
+                if n % _YIELD_EVERY == 0:
+                    time.sleep(0)  # let the control thread take the GIL during a long drain
+                    if mono() >= next_flush:
+                        break
+            now = mono()
+            if not failed and (now >= next_flush or stopping):
+                try:
+                    d = self._peek_drops()
+                    if d != reported:
+                        f.event(time.time_ns(), "warning", "log queue full: messages dropped",
+                                {"dropped": d - reported, "dropped_total": d})
+                        reported = d
+                    if self._live is not None:
+                        self._live_call("tick")
+                    f.flush()
+                except OSError as e:
+                    failed = True
+                    self._error = f"write failed: {e.strerror or e}"
+                next_flush = now + self._flush_s
+            if stopping and not q:
+                break
+            if not q:
+                time.sleep(_POLL_S)
+        return failed
+
+    def _note(self, f: RunFile, level: str, message: str, **fields: Any) -> None:
+        try:
+            f.event(time.time_ns(), level, message, fields)
+        except Exception:
+            pass
+
+    def _finish(self, failed: bool) -> None:
+        f = self._file
+        dropped = self._peek_drops() + self._discarded  # queued but never written count as dropped too
+        nbytes = 0
+        if self._live is not None:
+            try:
+                self._live.close()
+            except Exception:
+                pass
+        if not failed:
+            try:
+                log_info = {"messages_written": f.messages_written, "dropped": dropped, "malformed": self._bad,
+                            "queue_peak": self.queue_peak, "channel_counts": dict(f.counts),
+                            "flush_interval_s": self._flush_s}
+                f.write_metadata("summary", {**self._summary, "log": log_info})
+                nbytes = f.finish()
+            except Exception as e:
+                self._error = f"write failed: {getattr(e, 'strerror', None) or e}"
+                f.abandon()
+        else:
+            f.abandon()
+        try:
+            nbytes = nbytes or self.path.stat().st_size
+        except OSError:
+            pass
+        self._result = LogSummary(self.path, f.messages_written, dropped, nbytes, dict(f.counts), self._error)

@@ -1,0 +1,64 @@
+"""Optional real-time scheduling: SCHED_FIFO, CPU pinning, and keeping the GC out of the loop.
+
+Everything here is best effort with a clear message: a normal user cannot raise SCHED_FIFO, a
+container may not allow pinning. Never spin at RT priority without yielding: RateLoop sleeps most
+of each period and spins at most `spin_s`, well inside the kernel's RT throttling budget.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+from dataclasses import dataclass, field
+
+
+@dataclass
+class RealtimeSetup:
+    fifo_priority: int | None = None  # e.g. 50; None: normal scheduling
+    cpu: int | None = None  # pin to this CPU
+    messages: list[str] = field(default_factory=list)
+    fifo_active: bool = False
+    pinned: bool = False
+
+
+def apply_realtime(fifo_priority: int | None = None, cpu: int | None = None) -> RealtimeSetup:
+    """Try to apply the requested scheduling to the calling process; report what happened."""
+    st = RealtimeSetup(fifo_priority, cpu)
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            st.pinned = True
+            st.messages.append(f"pinned to CPU {cpu}")
+        except (OSError, ValueError, AttributeError) as e:
+            st.messages.append(f"cannot pin to CPU {cpu} ({e}); running unpinned")
+    if fifo_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            st.fifo_active = True
+            st.messages.append(f"SCHED_FIFO priority {fifo_priority}")
+        except PermissionError:
+            st.messages.append("SCHED_FIFO not permitted (needs root or CAP_SYS_NICE / rtprio limit); "
+                               "running with normal scheduling")
+        except (OSError, AttributeError) as e:
+            st.messages.append(f"SCHED_FIFO unavailable ({e}); running with normal scheduling")
+    return st
+
+
+class GcPause:
+    """Keep the cyclic garbage collector out of the loop: collect and freeze before, disable during.
+
+    Reference counting still frees almost everything; a full collection runs after the loop.
+    """
+
+    def __enter__(self) -> "GcPause":
+        self._was = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        gc.unfreeze()
+        if self._was:
+            gc.enable()
+        gc.collect()

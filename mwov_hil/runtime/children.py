@@ -1,0 +1,89 @@
+"""Child processes of a HIL session (hub, plant emulator): start, wait for "ready", stop cleanly.
+
+Children run in their own session, so a Ctrl-C at the terminal reaches only the controller, which
+then stops the robot (zero torque, DISABLE) before it stops them. On Linux they also get SIGTERM if
+the controller dies without cleaning up (PR_SET_PDEATHSIG), so nothing is left running.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+from typing import Sequence
+
+
+class ChildError(RuntimeError):
+    pass
+
+
+def _pdeathsig() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class Child:
+    def __init__(self, name: str, argv: Sequence[str], ready: str, timeout_s: float = 15.0,
+                 echo_stderr: bool = True) -> None:
+        self.name = name
+        self.argv = list(argv)
+        self.ready_re = re.compile(ready)
+        self.timeout = timeout_s
+        self.echo = echo_stderr
+        self.proc: subprocess.Popen[str] | None = None
+        self.match: re.Match[str] | None = None
+        self.lines: list[str] = []
+
+    def start(self) -> re.Match[str]:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.proc = subprocess.Popen(
+            self.argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+            start_new_session=True, preexec_fn=_pdeathsig if sys.platform.startswith("linux") else None,
+        )
+        q: "queue.Queue[str | None]" = queue.Queue()
+
+        def pump(stream, is_err: bool) -> None:
+            for line in stream:
+                self.lines.append(line.rstrip("\n"))
+                if is_err:
+                    if self.echo:
+                        sys.stderr.write(line)
+                else:
+                    q.put(line)
+            if not is_err:
+                q.put(None)
+
+        threading.Thread(target=pump, args=(self.proc.stdout, False), daemon=True).start()
+        threading.Thread(target=pump, args=(self.proc.stderr, True), daemon=True).start()
+        try:
+            while True:
+                line = q.get(timeout=self.timeout)
+                if line is None:
+                    raise ChildError(f"{self.name} exited before it was ready (code {self.proc.wait()}): "
+                                     + (self.lines[-1] if self.lines else "no output"))
+                m = self.ready_re.search(line)
+                if m:
+                    self.match = m
+                    return m
+        except queue.Empty:
+            self.stop()
+            raise ChildError(f"{self.name} did not report ready within {self.timeout:g} s") from None
+
+    def stop(self, timeout_s: float = 3.0) -> int | None:
+        p = self.proc
+        if p is None or p.poll() is not None:
+            return None if p is None else p.returncode
+        p.send_signal(signal.SIGTERM)
+        try:
+            return p.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            return p.wait()

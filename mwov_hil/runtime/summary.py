@@ -1,0 +1,51 @@
+"""End-of-run summary: tracking metrics (the same definitions as `mwov-hil sim`), timing, frames.
+
+Metrics are computed by `analysis.series.series_from_arrays` from the same cycle and truth arrays that
+were logged, so the numbers printed here equal those `mwov-hil analyze` computes from the MCAP.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from mwov_hil.analysis.metrics import compute_metrics, format_table
+from mwov_hil.analysis.series import series_from_arrays
+from mwov_hil.runtime.node import RunResult
+
+
+def summarize(res: RunResult, has_nn: bool, scenario: str, plant: str, controller: str, mode: str) -> dict[str, Any]:
+    metrics: dict[str, Any] = {}
+    if len(res.cycles):
+        s = series_from_arrays(res.cycles, res.truth if len(res.truth) else None, has_nn=has_nn)
+        metrics = compute_metrics(s)
+    return {
+        "scenario": scenario, "plant": plant, "controller": controller, "mode": mode,
+        "stopped_by": res.stopped_by,
+        "fault": res.fault,
+        "pose_source": "truth" if len(res.truth) else "estimate",
+        **metrics,
+        "timing": dataclasses.asdict(res.timing),
+        "counters": res.counters,
+    }
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    lines = []
+    if "rmse_pos_m" in s:
+        lines.append(format_table([s]))
+        lines.append(f"(errors against the {'emulator ground truth (100 Hz, interpolated)' if s['pose_source'] == 'truth' else 'odometry estimate'})")
+    t = s["timing"]
+    lines.append(f"timing: {t['cycles']} cycles; period error p50/p99/max {t['period_error_p50_us']:.1f} / "
+                 f"{t['period_error_p99_us']:.1f} / {t['period_error_max_us']:.1f} us; compute p50/p99 "
+                 f"{t['compute_p50_us']:.1f} / {t['compute_p99_us']:.1f} us; overruns {t['overruns']} "
+                 f"({t['skipped']} deadlines skipped)")
+    c = s["counters"]
+    d = c["decoder"]
+    lines.append(f"frames: {c['frames_tx']} sent, {c['frames_rx']} received, {c['frames_rejected']} rejected "
+                 f"(bad CRC {d['bad_crc']}, stale {d['stale']}, wrong DLC {d['wrong_dlc']}, unknown ID {d['unknown_id']}), "
+                 f"{d['skipped']} lost (counter gaps); hold cycles {c['hold_cycles']}; torque clamps {c['clamped']}")
+    lines.append(f"holds: {c['hold_events']} event(s), {c['hold_cycles']} cycles; ride-through cycles {c['ride_through_cycles']}; "
+                 f"encoder glitches rejected {sum(c['glitches_rejected'])}; error/remote frames {c['other_frames']}")
+    lines.append(f"ended: {s['stopped_by']}" + (f" ({s['fault']})" if s.get("fault") else ""))
+    return "\n".join(lines)

@@ -1,0 +1,69 @@
+"""Fault-injection settings: plain data, shared by scenario files and `plant-emulator` flags.
+
+Every fault acts at the emulated robot (the drivers' side of the bus) and is timed on the plant
+clock (seconds since the first ENABLE), so a run with a fixed seed injects the same faults at the
+same moments. docs/faults.md specifies what each side does about each one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any, Mapping
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    drop_rate: float = 0.0  # probability that a frame is lost, each frame, both directions
+    delay_ms: float = 0.0  # extra latency of every frame the drivers send
+    jitter_ms: float = 0.0  # plus a uniform random 0..jitter_ms (frames can overtake each other)
+    duplicate_rate: float = 0.0  # probability that a sent frame goes out twice
+    reorder_rate: float = 0.0  # probability that a sent frame is held back behind the next one
+    corrupt_rate: float = 0.0  # probability that one random payload bit of a sent frame flips
+    silence_at_s: float | None = None  # pulled cable: from this time ...
+    silence_ms: float = 0.0  # ... for this long the drivers send nothing and hear nothing
+    reset_at_s: float | None = None  # a driver resets at this time:
+    reset_node: int = 1  # counters restart at 0, state DISABLED + DRIVER_RESET fault until re-enabled
+    babble_rate_hz: float = 0.0  # a babbling node floods the bus with unknown IDs at this rate
+    babble_id: int = 0x7FF
+    babble_at_s: float = 0.0  # from this time ...
+    babble_ms: float = math.inf  # ... for this long
+    glitch_at_s: float | None = None  # one feedback frame with a wild angle (valid CRC) at this time
+    glitch_node: int = 1
+    glitch_rad: float = 50.0
+    seed: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("drop_rate", "duplicate_rate", "reorder_rate", "corrupt_rate"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise ValueError(f"fault {name} must be a probability in [0, 1], got {v!r}")
+        for name in ("delay_ms", "jitter_ms", "silence_ms", "babble_rate_hz", "babble_ms"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v >= 0 and v == v):
+                raise ValueError(f"fault {name} must be >= 0, got {v!r}")
+        for name in ("reset_node", "glitch_node"):
+            if getattr(self, name) not in (1, 2, 3, 4):
+                raise ValueError(f"fault {name} must be a node 1..4, got {getattr(self, name)!r}")
+        if not 0 <= self.babble_id <= 0x7FF:
+            raise ValueError(f"fault babble_id must be an 11-bit ID, got {self.babble_id!r}")
+
+    @property
+    def active(self) -> bool:
+        return self != FaultConfig(seed=self.seed)
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any]) -> "FaultConfig":
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown fault key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+        try:
+            return cls(**dict(data))
+        except TypeError as e:
+            raise ValueError(str(e)) from None
+
+    def describe(self) -> str:
+        d = FaultConfig(seed=self.seed)
+        parts = [f"{f.name}={getattr(self, f.name)}" for f in fields(self) if getattr(self, f.name) != getattr(d, f.name) and f.name != "seed"]
+        return ", ".join(parts) or "none"

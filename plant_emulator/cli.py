@@ -1,0 +1,75 @@
+"""`plant-emulator`: the emulated robot as a CAN node (four drivers + the uncertain plant)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+import time
+
+from mwov_hil.bus.factory import BusError, add_bus_arguments, open_bus, spec_from_args
+from mwov_hil.model.plant import PLANT_KINDS
+from mwov_hil.realtime.sched import apply_realtime
+from mwov_hil.scenarios import ScenarioError, load_scenario
+from plant_emulator.emulator import EmulatorConfig, PlantEmulator
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plant-emulator", description="Emulate the four motor drivers and the "
+                                "uncertain vehicle dynamics of the paper as a CAN node.")
+    add_bus_arguments(p)
+    p.add_argument("-s", "--scenario", default="case1", help="built-in scenario name or TOML file (default case1)")
+    p.add_argument("-p", "--plant", choices=sorted(PLANT_KINDS), default=None, help="paper or mismatch (default: the scenario's)")
+    p.add_argument("--lockstep", action="store_true", help="advance one control period per received torque command")
+    p.add_argument("--cmd-timeout-ms", type=float, default=20.0, help="command watchdog timeout (default 20 ms)")
+    p.add_argument("--protocol-version", type=lambda v: int(v, 0), default=None,
+                   help="protocol version the drivers report (default: this DBC's); to emulate other firmware")
+    p.add_argument("--duration", type=float, default=None, help="exit after this many seconds (default: run until stopped)")
+    p.add_argument("--rt", type=int, default=None, metavar="PRIO", help="try SCHED_FIFO at this priority")
+    p.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
+    p.add_argument("-q", "--quiet", action="store_true", help="do not print driver events")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
+    args = p.parse_args(argv)
+
+    def fail(msg: str) -> int:
+        print(f"plant-emulator: error: {msg}", file=sys.stderr)
+        return 2
+
+    try:
+        sc = load_scenario(args.scenario)
+        if args.plant:
+            sc = sc.with_plant(args.plant)
+        cfg_kw = {"lockstep": args.lockstep, "cmd_timeout_s": args.cmd_timeout_ms / 1000.0}
+        if args.protocol_version is not None:
+            cfg_kw["protocol_version"] = args.protocol_version
+        cfg = EmulatorConfig(**cfg_kw)
+        spec = spec_from_args(args)
+        bus = open_bus(spec)
+    except (ScenarioError, BusError, ValueError) as e:
+        return fail(str(e))
+    for m in apply_realtime(args.rt, args.cpu).messages:
+        print(f"plant-emulator: {m}", file=sys.stderr)
+    say = (lambda t: None) if args.quiet else (lambda t: print(f"plant-emulator: {t}", file=sys.stderr, flush=True))
+    emu = PlantEmulator(bus, sc, cfg, on_event=say)
+    signal.signal(signal.SIGTERM, lambda *a: emu.stop())
+    signal.signal(signal.SIGINT, lambda *a: emu.stop())
+    print(f"plant-emulator: ready on {spec.describe()} (scenario {sc.name}, plant {sc.plant.kind}, "
+          f"{'lockstep' if args.lockstep else 'real time'}, protocol 0x{cfg.protocol_version:04X})", flush=True)
+    t0 = time.monotonic()
+    try:
+        emu.run(args.duration)
+    finally:
+        bus.shutdown()
+    print(f"plant-emulator: stopped after {time.monotonic() - t0:.1f} s, {emu.steps} plant steps, "
+          f"{emu.frames_sent} frames sent, {emu.decoder.counters.rejected} rejected, "
+          f"{emu.watchdog_trips} watchdog trip(s)", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""The plant emulator's drivers in-process on python-can's virtual bus: real frames, no mocks."""
+
+import time
+import uuid
+
+import can
+import pytest
+
+from mwov_hil.protocol import (
+    DRIVER_STATUS_IDS,
+    HOST_COMMAND_ID,
+    WHEEL_FEEDBACK_IDS,
+    WHEEL_TORQUE_CMD_ID,
+    Command,
+    DriverFault,
+    DriverState,
+    FeedbackStatus,
+    FrameDecoder,
+    HostCommand,
+    TorqueCommand,
+    encode_host_command,
+    encode_torque_command,
+)
+from mwov_hil.scenarios import load_scenario
+from plant_emulator import EmulatorConfig, PlantEmulator
+
+
+@pytest.fixture
+def pair():
+    ch = f"emu-{uuid.uuid4().hex}"
+    eb, hb = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    emu = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig())
+    yield emu, hb
+    eb.shutdown()
+    hb.shutdown()
+
+
+def host(bus, cmd, counter):
+    bus.send(can.Message(arbitration_id=HOST_COMMAND_ID, data=encode_host_command(HostCommand(cmd, 0xF, counter)), is_extended_id=False))
+
+
+def torque(bus, t, counter):
+    bus.send(can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, data=encode_torque_command(TorqueCommand(t, counter)), is_extended_id=False))
+
+
+def test_enable_torque_disable_cycle(pair):
+    emu, hb = pair
+    host(hb, Command.ENABLE, 0)
+    emu.drain(now=0.0)
+    assert all(d.state == DriverState.ENABLED for d in emu.drivers) and emu.running
+    torque(hb, (1.0, -2.0, 40.0, 0.5), 0)  # 40 N m is clamped by the codec to the protocol's +32
+    emu.drain(now=0.001)
+    assert [d.applied_torque(emu.limit) for d in emu.drivers] == [1.0, -2.0, 30.0, 0.5]  # driver limit 30
+    assert emu.drivers[2].limited
+    host(hb, Command.DISABLE, 1)
+    emu.drain(now=0.002)
+    assert all(d.state == DriverState.DISABLED for d in emu.drivers)
+    assert [d.applied_torque(emu.limit) for d in emu.drivers] == [0.0] * 4
+
+
+def test_watchdog_trips_after_the_timeout_and_latches(pair):
+    emu, hb = pair
+    host(hb, Command.ENABLE, 0)
+    emu.drain(now=10.0)
+    torque(hb, (5.0, 5.0, 5.0, 5.0), 0)
+    emu.drain(now=10.001)
+    emu.check_watchdog(10.001 + 0.0199)
+    assert emu.watchdog_trips == 0
+    emu.check_watchdog(10.001 + 0.0201)
+    assert emu.watchdog_trips == 1
+    assert all(d.state == DriverState.FAULT and d.faults & DriverFault.COMMAND_TIMEOUT for d in emu.drivers)
+    assert [d.applied_torque(emu.limit) for d in emu.drivers] == [0.0] * 4
+    assert all(d.feedback_status() & FeedbackStatus.CMD_TIMEOUT for d in emu.drivers)
+    torque(hb, (5.0, 5.0, 5.0, 5.0), 1)  # a late command does not re-enable a faulted driver
+    emu.drain(now=10.03)
+    assert [d.applied_torque(emu.limit) for d in emu.drivers] == [0.0] * 4
+    host(hb, Command.CLEAR_FAULTS, 1)
+    host(hb, Command.ENABLE, 2)
+    emu.drain(now=10.04)
+    assert all(d.state == DriverState.ENABLED and not d.faults for d in emu.drivers)
+
+
+def test_estop_is_a_latched_fault(pair):
+    emu, hb = pair
+    host(hb, Command.ENABLE, 0)
+    host(hb, Command.EMERGENCY_STOP, 1)
+    emu.drain(now=0.0)
+    assert all(d.state == DriverState.FAULT and d.faults & DriverFault.ESTOP for d in emu.drivers)
+    host(hb, Command.ENABLE, 2)
+    emu.drain(now=0.01)
+    assert all(d.state == DriverState.FAULT for d in emu.drivers)
+
+
+def test_feedback_status_and_truth_frames_are_valid_protocol(pair):
+    emu, hb = pair
+    host(hb, Command.ENABLE, 0)
+    emu.drain(now=0.0)
+    for k in range(10):
+        torque(hb, (2.0, 2.0, 2.0, 2.0), k + 1)
+        emu.drain(now=0.001 * (k + 1))
+        emu.advance(1)
+        emu.send_feedback()
+    dec = FrameDecoder()
+    got = {}
+    m = hb.recv(0.1)
+    while m is not None:
+        msg = dec.decode(m.arbitration_id, bytes(m.data))
+        assert msg is not None, hex(m.arbitration_id)
+        got.setdefault(m.arbitration_id, []).append(msg)
+        m = hb.recv(0.0)
+    assert all(len(got[i]) == 10 for i in WHEEL_FEEDBACK_IDS)
+    assert len(got[0x300]) == 1  # ground truth every 10 plant steps
+    assert all(i in got for i in DRIVER_STATUS_IDS)  # the state change was announced at once
+    fb = got[WHEEL_FEEDBACK_IDS[0]][-1]
+    assert fb.angle_rad == pytest.approx(emu.plant.state[0], abs=1e-4)
+    assert fb.velocity_rad_s == pytest.approx(emu.plant.state[4], abs=2e-3)
+    assert fb.status & FeedbackStatus.ENABLED
+    assert dec.counters.rejected == 0
+
+
+def test_garbage_frames_are_counted_not_raised(pair):
+    emu, hb = pair
+    for i in range(50):
+        hb.send(can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, data=bytes([i] * 8), is_extended_id=False))
+        hb.send(can.Message(arbitration_id=0x7FF, data=b"\x01", is_extended_id=False))
+    emu.drain(now=0.0)
+    c = emu.decoder.counters
+    assert c.received == 100 and c.accepted + c.rejected == 100 and c.unknown_id == 50

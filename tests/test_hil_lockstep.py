@@ -1,0 +1,104 @@
+"""Lockstep HIL over real CAN frames reproduces the offline simulation (issue 4, equivalence).
+
+Tolerance, and why: the HIL controller sees what the protocol carries, the simulation the plant's
+floats. Feedback angles are quantised to 1e-4 rad and speeds to 0.002 rad/s; torques to 1/128 N m.
+The quantisation errors are bounded and zero-mean, and the closed loop does not amplify them, so
+the two trajectories stay within 1 mm (measured: ~2e-5 m over 10 s) and the torques within a few LSB.
+"""
+
+import dataclasses
+import threading
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from mwov_hil.log.records import CYCLE_INDEX as CI
+from mwov_hil.runtime.node import ControllerNode, NodeConfig
+from mwov_hil.scenarios import load_scenario
+from mwov_hil.scenarios.build import build_stack
+from mwov_hil.sim import simulate
+from plant_emulator import EmulatorConfig, PlantEmulator
+
+POSE_TOL_M = 1e-3
+TORQUE_TOL_NM = 0.1  # ~13 LSB of 1/128 N m
+
+
+def lockstep_virtual(sc, controller):
+    ch = f"ls-{uuid.uuid4().hex}"
+    eb, cb = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    emu = PlantEmulator(eb, sc, EmulatorConfig(lockstep=True))
+    th = threading.Thread(target=emu.run, daemon=True)
+    th.start()
+    node = ControllerNode(cb, build_stack(sc, controller), sc.steps, NodeConfig(lockstep=True))
+    try:
+        node.startup()
+        res = node.run()
+    finally:
+        node.shutdown()
+        emu.stop()
+        th.join(3)
+        eb.shutdown()
+        cb.shutdown()
+    return res
+
+
+def compare(res, sim):
+    n = len(res.cycles)
+    assert n == len(sim.data)
+    est_h = res.cycles[:, CI["est_x"]:CI["est_x"] + 3]
+    est_s = sim.block("est", 3)
+    u_h = res.cycles[:, CI["u1"]:CI["u1"] + 4]
+    u_s = sim.block("u", 4)
+    # truth frames: t_s on the controller's clock, pose quantised to 0.5 mm
+    tr = res.truth
+    k = np.rint(tr[:, 0] / sim.scenario.dt).astype(int)
+    true_s = sim.block("true", 3)[k]
+    return (np.abs(est_h - est_s).max(), np.abs(u_h - u_s).max(), np.abs(tr[:, 1:3] - true_s[:, 0:2]).max(), len(tr))
+
+
+@pytest.mark.parametrize("controller", ["nnasmc-robust", "smc"])
+def test_lockstep_virtual_matches_simulation(controller):
+    sc = dataclasses.replace(load_scenario("case2"), duration_s=10.0)
+    res = lockstep_virtual(sc, controller)
+    sim = simulate(sc, controller)
+    d_est, d_u, d_truth, n_truth = compare(res, sim)
+    print(f"{controller}: max |est diff| {d_est:.2e} m, max |u diff| {d_u:.4f} N m, max |truth diff| {d_truth:.2e} m")
+    assert d_est < POSE_TOL_M
+    assert d_truth < POSE_TOL_M
+    assert d_u < TORQUE_TOL_NM
+    assert n_truth == 999  # ground truth at 100 Hz for 10 s (the last one comes with step 10000)
+    assert res.counters["frames_rejected"] == 0 and res.counters["hold_cycles"] == 0
+
+
+def test_lockstep_is_deterministic():
+    sc = dataclasses.replace(load_scenario("case1"), duration_s=3.0)
+    a = lockstep_virtual(sc, "nnasmc-robust")
+    b = lockstep_virtual(sc, "nnasmc-robust")
+    cols = [i for name, i in CI.items() if name not in ("lateness_us", "compute_us")]
+    np.testing.assert_array_equal(a.cycles[:, cols], b.cycles[:, cols])
+    np.testing.assert_array_equal(a.truth[:, 1:], b.truth[:, 1:])
+
+
+def test_lockstep_over_the_hub_in_separate_processes_matches_simulation():
+    from hil_helpers import start_emulator, start_hub
+
+    from mwov_hil.bus.factory import BusSpec, open_bus
+
+    sc = dataclasses.replace(load_scenario("case2"), duration_s=4.0)
+    hub, port = start_hub()
+    emu = start_emulator(port, "--lockstep", scenario="case2")
+    bus = open_bus(BusSpec("socketcand", "vcan0", None, {"host": "127.0.0.1", "port": port}))
+    node = ControllerNode(bus, build_stack(sc, "nnasmc-robust"), sc.steps, NodeConfig(lockstep=True))
+    try:
+        node.startup()
+        res = node.run()
+    finally:
+        node.shutdown()
+        bus.shutdown()
+        emu.stop()
+        hub.stop()
+    d_est, d_u, d_truth, _ = compare(res, simulate(sc, "nnasmc-robust"))
+    print(f"hub: max |est diff| {d_est:.2e} m, max |u diff| {d_u:.4f} N m, max |truth diff| {d_truth:.2e} m")
+    assert d_est < POSE_TOL_M and d_truth < POSE_TOL_M and d_u < TORQUE_TOL_NM

@@ -1,0 +1,104 @@
+"""The run log written by a separate process through the shared-memory ring (log/process_logger.py)."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+from mcap.reader import make_reader
+
+from mwov_hil.analysis.reader import load_run
+from mwov_hil.log.process_logger import open_process_run_log
+from mwov_hil.log.records import CYCLE_FIELDS
+
+
+def _fill(log, n, t0=1_700_000_000_000_000_000):
+    for k in range(n):
+        t = t0 + k * 1_000_000
+        for i in range(5):
+            log.can(t, 0x201 + i % 4, bytes([k % 256, i, 0, 0, 0, 0, 7]), i == 0, t - 100)
+        log.cycle(t, tuple([k, k * 1e-3] + [0.5] * (len(CYCLE_FIELDS) - 2)))
+        log.wheel_command(t, [0.1, 0.2, 0.3, 0.4], k % 16)
+        log.wheel_feedback(t, [1.0] * 4, [2.0] * 4, [k % 16] * 4, [1] * 4, [0] * 4)
+        if k % 10 == 0:
+            log.truth(t, k * 1e-3, 0.1, 0.2, 0.3)
+
+
+def test_every_record_arrives_with_the_right_counts(tmp_path):
+    log = open_process_run_log(tmp_path, "case2", "nnasmc-robust", mode="hil", config={"x": 1}, attachments={"a.txt": b"hi"})
+    _fill(log, 2000)
+    log.event(time.time_ns(), "info", "hello", n=3)
+    log.set_summary({"ok": True})
+    s = log.close()
+    assert s.error is None and s.dropped == 0
+    run = load_run(s.path)
+    assert run.cycles.shape == (2000, len(CYCLE_FIELDS))
+    assert run.counts["/can/tx"] == 2000 and run.counts["/can/rx"] == 8000
+    assert run.counts["/wheels/command"] == 2000 and run.counts["/wheels/feedback"] == 2000
+    assert len(run.truth) == 200
+    assert run.summary["ok"] is True and run.summary["log_ring_dropped"] == 0
+    assert any(e.message == "hello" for e in run.events)
+    assert "a.txt" in run.attachments
+
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    sys.path.insert(0, {tests!r})
+    from test_log_process import _fill
+    from mwov_hil.log.process_logger import open_process_run_log
+    log = open_process_run_log({d!r}, "case2", "pid", mode="hil", config={{}}, attachments={{}})
+    print(log.path, flush=True)
+    k = 0
+    while True:
+        _fill(log, 100, t0=1_700_000_000_000_000_000 + k * 100_000_000)
+        k += 1
+        print(k * 100, flush=True)
+        time.sleep(0.1)
+""")
+
+
+def test_controller_sigkill_loses_nothing_and_the_file_is_valid(tmp_path):
+    p = subprocess.Popen([sys.executable, "-c", CHILD.format(tests=os.path.dirname(__file__), d=str(tmp_path))],
+                         stdout=subprocess.PIPE, text=True)
+    path = p.stdout.readline().strip()
+    last = 0
+    while last < 1500:
+        last = int(p.stdout.readline())
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    # the writer process notices its parent is gone, drains the ring and finalises the file
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        try:
+            with open(path, "rb") as f:
+                make_reader(f).get_summary()
+            break
+        except Exception:
+            time.sleep(0.2)
+    with open(path, "rb") as f:
+        assert make_reader(f).get_summary() is not None  # indexed: no recovery needed
+    run = load_run(path)
+    # everything the controller handed over before it died is there (it printed `last` after putting)
+    assert len(run.cycles) >= last
+    assert run.counts["/can/tx"] == len(run.cycles)
+    assert "controller process died" in run.summary["stopped_by"]
+
+
+def test_a_full_ring_drops_and_counts_never_blocks(tmp_path):
+    log = open_process_run_log(tmp_path, "case2", "pid", mode="hil", config={}, attachments={}, slots=256)
+    os.kill(log.proc.pid, signal.SIGSTOP)  # the writer stops reading
+    try:
+        t0 = time.perf_counter()
+        _fill(log, 200)  # 200 * 8.1 records >> 256 slots
+        elapsed = time.perf_counter() - t0
+    finally:
+        os.kill(log.proc.pid, signal.SIGCONT)
+    assert elapsed < 5.0  # did not wait for the writer (about 1-2 us per record)
+    assert log.dropped == 200 * 8 + 20 - 256
+    s = log.close()
+    run = load_run(s.path)
+    assert run.summary["log_ring_dropped"] == log.dropped
+    assert any("log ring full" in e.message for e in run.events)

@@ -1,0 +1,120 @@
+"""Rerun: `mwov-hil view --save` recordings, and RerunLive to a FileSink and to a headless CLI server."""
+
+import os
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from mwov_hil.log import open_run_log
+from mwov_hil.log.rerun_live import RerunLive, launch_rerun
+from mwov_hil.log.synthetic import run_synthetic
+
+NO_DISPLAY = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+EXPECTED = {"/errors", "/wheels/speed", "/wheels/speed_ref", "/wheels/torque", "/internals/s_norm", "/internals/w_norm",
+            "/timing/lateness_us", "/timing/compute_us"}
+
+
+def _scalar_rows(path):
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    widths: dict[str, int] = {}
+    other: set[str] = set()
+    for c in RrdReader(str(path)).stream():
+        rb = c.to_record_batch()
+        names = rb.schema.names
+        if "Scalars:scalars" in names and "time" in names:
+            rows[c.entity_path] = rows.get(c.entity_path, 0) + rb.num_rows
+            widths[c.entity_path] = len(rb.column("Scalars:scalars")[0])
+        else:
+            other |= {f"{c.entity_path}:{n}" for n in names if n not in ("rerun.controls.RowId", "time")}
+    return rows, widths, other
+
+
+@pytest.fixture(scope="module")
+def synthetic_mcap(tmp_path_factory):
+    d = tmp_path_factory.mktemp("view")
+    log = open_run_log(d, "synthetic", "nnasmc", mode="hil", config={}, attachments={})
+    run_synthetic(log, 1500, realtime=False)
+    log.event(time.time_ns(), "warning", "test warning", code=7)
+    return log.close().path
+
+
+def test_view_save_writes_the_expected_entities(synthetic_mcap, tmp_path):
+    out = tmp_path / "v.rrd"
+    p = subprocess.run([sys.executable, "-m", "mwov_hil", "view", str(synthetic_mcap), "--save", str(out)],
+                       capture_output=True, text=True, timeout=120, env=NO_DISPLAY)
+    assert p.returncode == 0, p.stderr
+    rows, widths, other = _scalar_rows(out)
+    assert set(rows) == EXPECTED and all(n == 1500 for n in rows.values())
+    assert widths["/errors"] == 3 and widths["/wheels/torque"] == 4 and widths["/timing/compute_us"] == 1
+    for e in ("/world/xy/reference:LineStrips2D:strips", "/world/xy/estimate:LineStrips2D:strips",
+              "/world/xy/truth:LineStrips2D:strips", "/world/xy/robot/truth:Points2D:positions",
+              "/world/xy/robot/estimate:Points2D:positions", "/events:TextLog:text", "/world/xy:Transform3D:scale"):
+        assert e in other, e
+    # without a display and without --save: next to the file, and it says so
+    p = subprocess.run([sys.executable, "-m", "mwov_hil", "view", str(synthetic_mcap)], capture_output=True, text=True,
+                       timeout=120, env=NO_DISPLAY)
+    assert p.returncode == 0 and "no display" in p.stderr and synthetic_mcap.with_suffix(".rrd").exists()
+
+
+def test_rerun_live_filesink_batches_on_the_writer_thread(tmp_path):
+    rrd = tmp_path / "live.rrd"
+    live = RerunLive(save=rrd, rate_hz=20.0)
+    seen: set[str] = set()
+    orig = live.cycle
+
+    def spy(t_ns, values):
+        seen.add(threading.current_thread().name)
+        orig(t_ns, values)
+
+    live.cycle = spy
+    log = open_run_log(tmp_path, "s", "nnasmc", mode="hil", config={}, attachments={}, live=live)
+    t0 = time.monotonic()
+    run_synthetic(log, 600, realtime=True)  # 0.6 s at 1 kHz
+    log.close()
+    elapsed = time.monotonic() - t0
+    assert seen == {f"mcap-writer:{log.path.name}"}  # never the control thread
+    assert live.cycles_sent == 600
+    assert 2 <= live.sends <= elapsed * 20 + 2  # batched at <= 20 Hz, not per cycle
+    rows, _, other = _scalar_rows(rrd)
+    assert set(rows) == EXPECTED and all(n == 600 for n in rows.values())
+    assert "/world/xy/estimate:Points2D:positions" in other and "/events:TextLog:text" in other
+
+
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")
+def test_rerun_live_to_a_headless_cli_server(tmp_path):
+    rrd = tmp_path / "server.rrd"
+    srv = launch_rerun(save=rrd, viewer=False)
+    try:
+        assert srv.url.startswith("rerun+http://127.0.0.1:")
+        listen_addrs = _listening(srv.port)
+        live = RerunLive(url=srv.url)
+        log = open_run_log(tmp_path, "s", "pid", mode="hil", config={}, attachments={}, live=live)
+        run_synthetic(log, 300, realtime=False)
+        log.close()
+        time.sleep(0.5)  # let the server write what it received before it is stopped
+    finally:
+        srv.stop()
+    rows, _, _ = _scalar_rows(rrd)  # no RRD footer after SIGINT: RrdReader.stream() still reads it
+    assert rows.get("/errors") == 300 and rows.get("/wheels/speed") == 300
+    assert listen_addrs == {"127.0.0.1"}
+
+
+def _listening(port):
+    """Local addresses with a socket listening on `port` (from /proc/net/tcp{,6})."""
+    out = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = open(name).read().splitlines()[1:]
+        except OSError:
+            continue
+        for ln in lines:
+            local, state = ln.split()[1], ln.split()[3]
+            addr, p = local.rsplit(":", 1)
+            if state == "0A" and int(p, 16) == port:  # 0A = LISTEN
+                out.add("127.0.0.1" if addr in ("0100007F", "0000000000000000FFFF00000100007F") else addr)
+    return out
