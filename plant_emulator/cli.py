@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import signal
 import sys
 import time
@@ -28,8 +29,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="exit after this many seconds (default: run until stopped)")
     p.add_argument("--rt", type=int, default=None, metavar="PRIO", help="try SCHED_FIFO at this priority")
     p.add_argument("--cpu", type=int, default=None, help="pin to this CPU")
+    p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE",
+                   help="inject a fault, repeatable, e.g. drop_rate=0.05 silence_at_s=3 silence_ms=200 "
+                        "(keys: docs/faults.md; they override the scenario's [faults] table)")
     p.add_argument("-q", "--quiet", action="store_true", help="do not print driver events")
     return p
+
+
+def parse_faults(base, items: list[str]):
+    """Scenario faults overridden by --fault KEY=VALUE items (ValueError with one line on bad input)."""
+    import dataclasses
+
+    from mwov_hil.scenarios.faults import FaultConfig
+
+    upd = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--fault expects KEY=VALUE, got {item!r}")
+        k, v = (x.strip() for x in item.split("=", 1))
+        try:
+            upd[k] = int(v, 0) if k in ("reset_node", "glitch_node", "babble_id", "seed") else float(v)
+        except ValueError:
+            raise ValueError(f"--fault {k}: not a number: {v!r}") from None
+    merged = {**dataclasses.asdict(base), **upd}
+    return FaultConfig.from_mapping(merged)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         sc = load_scenario(args.scenario)
         if args.plant:
             sc = sc.with_plant(args.plant)
+        if args.fault:
+            sc = dataclasses.replace(sc, faults=parse_faults(sc.faults, args.fault))
         cfg_kw = {"lockstep": args.lockstep, "cmd_timeout_s": args.cmd_timeout_ms / 1000.0}
         if args.protocol_version is not None:
             cfg_kw["protocol_version"] = args.protocol_version
@@ -55,7 +80,13 @@ def main(argv: list[str] | None = None) -> int:
     for m in apply_realtime(args.rt, args.cpu).messages:
         print(f"plant-emulator: {m}", file=sys.stderr)
     say = (lambda t: None) if args.quiet else (lambda t: print(f"plant-emulator: {t}", file=sys.stderr, flush=True))
-    emu = PlantEmulator(bus, sc, cfg, on_event=say)
+    try:
+        emu = PlantEmulator(bus, sc, cfg, on_event=say)
+    except ValueError as e:
+        bus.shutdown()
+        return fail(str(e))
+    if sc.faults.active:
+        print(f"plant-emulator: injecting faults: {sc.faults.describe()}", file=sys.stderr, flush=True)
     signal.signal(signal.SIGTERM, lambda *a: emu.stop())
     signal.signal(signal.SIGINT, lambda *a: emu.stop())
     print(f"plant-emulator: ready on {spec.describe()} (scenario {sc.name}, plant {sc.plant.kind}, "
@@ -68,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"plant-emulator: stopped after {time.monotonic() - t0:.1f} s, {emu.steps} plant steps, "
           f"{emu.frames_sent} frames sent, {emu.decoder.counters.rejected} rejected, "
           f"{emu.watchdog_trips} watchdog trip(s)", file=sys.stderr, flush=True)
+    if sc.faults.active:
+        print(f"plant-emulator: faults injected {json.dumps(emu.faults.stats.as_dict())}", file=sys.stderr, flush=True)
     return 0
 
 

@@ -184,8 +184,6 @@ class PlantEmulator:
             self.send_status()
         for cid, d in f.babble_frames(t, self.dt):
             self._put(cid, d)
-        for cid, d in f.due(self._now):
-            self._put(cid, d)
 
     def send_feedback(self) -> None:
         st = self.plant.state
@@ -246,6 +244,8 @@ class PlantEmulator:
             self.check_watchdog(now)
             if self.running:
                 self.inject_timed_faults()
+            for cid, d in self.faults.due(now):  # delayed frames (also heartbeats before the first ENABLE)
+                self._put(cid, d)
             self.advance(k - last_k if last_k >= 0 else 1)  # integrate the wall-clock time that passed
             last_k = k
             self.send_feedback()

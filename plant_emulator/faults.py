@@ -48,7 +48,7 @@ class FaultInjector:
         self.stats = FaultStats()
         self._held: list[_Held] = []
         self._seq = 0
-        self._behind: tuple[int, bytes] | None = None  # a frame held back for reordering
+        self._behind: dict[int, bytes] = {}  # per ID: a frame held back behind that ID's next frame
         self._babble_acc = 0.0
         self.reset_done = False
         self.glitch_done = False
@@ -104,11 +104,11 @@ class FaultInjector:
             out.append((can_id, data))
             st.duplicated += 1
         if c.reorder_rate:
-            if self._behind is not None:
-                out.append(self._behind)  # the held frame goes out after this one
-                self._behind = None
+            held = self._behind.pop(can_id, None)
+            if held is not None:
+                out.append((can_id, held))  # the held frame goes out after the newer one of its ID
             elif rng.random() < c.reorder_rate:
-                self._behind = out.pop(0)
+                self._behind[can_id] = out.pop(0)[1]
                 st.reordered += 1
         if c.delay_ms or c.jitter_ms:
             due = now + (c.delay_ms + rng.random() * c.jitter_ms) / 1000.0

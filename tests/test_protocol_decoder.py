@@ -17,7 +17,7 @@ IDS = sorted(layout_by_id())
 
 
 def _balanced(c: DecoderCounters) -> bool:
-    return c.received == c.accepted + c.bad_crc + c.stale + c.wrong_dlc + c.unknown_id
+    return c.received == c.accepted + c.bad_crc + c.stale + c.out_of_order + c.wrong_dlc + c.unknown_id
 
 
 @st.composite

@@ -66,21 +66,39 @@ def test_repeated_counter_is_rejected_as_stale_even_with_new_data() -> None:
 
 def test_skipped_counters_are_counted_and_wrap_15_to_0_is_fine() -> None:
     e = _checker()
-    results = [e.check(WHEEL_TORQUE_CMD_ID, _frame(c)) for c in (13, 14, 15, 0, 1, 4, 12, 2)]
+    results = [e.check(WHEEL_TORQUE_CMD_ID, _frame(c)) for c in (13, 14, 15, 0, 1, 4, 11, 1)]
     assert results == [E2EResult.OK] * 8
-    # 15 -> 0 and 0 -> 1 are steps of 1; 1 -> 4 skips 2; 4 -> 12 skips 7; 12 -> 2 (mod 16: +6) skips 5
-    assert e.skipped_total == 2 + 7 + 5 == e.skipped[WHEEL_TORQUE_CMD_ID]
+    # 15 -> 0 and 0 -> 1 are steps of 1; 1 -> 4 skips 2; 4 -> 11 skips 6; 11 -> 1 (mod 16: +6) skips 5
+    assert e.skipped_total == 2 + 6 + 5 == e.skipped[WHEEL_TORQUE_CMD_ID]
 
 
-def test_counter_restarting_at_zero_is_just_a_jump() -> None:
+def test_a_late_frame_is_rejected_as_out_of_order_not_counted_as_lost() -> None:
+    e = _checker()
+    got = [e.check(WHEEL_TORQUE_CMD_ID, _frame(c)) for c in (5, 7, 6, 8, 9)]
+    # 6 arrives after 7 (jitter): jump 15 > MAX_DELTA, rejected; 8 follows 7 normally
+    assert got == [E2EResult.OK, E2EResult.OK, E2EResult.OUT_OF_ORDER, E2EResult.OK, E2EResult.OK]
+    assert e.skipped_total == 1  # 6 looked lost when 7 came; nothing else
+
+
+def test_after_an_outage_the_receiver_resynchronises_losing_one_frame() -> None:
+    e = _checker()
+    for c in (1, 2, 3):
+        e.check(WHEEL_TORQUE_CMD_ID, _frame(c))
+    # 200 frames later the counter is at (3 + 200) % 16 = 11: jump 8, outside the window
+    got = [e.check(WHEEL_TORQUE_CMD_ID, _frame(c % 16)) for c in (11, 12, 13)]
+    assert got == [E2EResult.OUT_OF_ORDER, E2EResult.OK, E2EResult.OK]
+
+
+def test_counter_restarting_at_zero_resynchronises() -> None:
     e = _checker()
     for c in (7, 8):
         e.check(WHEEL_TORQUE_CMD_ID, _frame(c))
-    assert e.check(WHEEL_TORQUE_CMD_ID, _frame(0)) is E2EResult.OK  # driver reset: 8 -> 0 is +8
-    assert e.skipped_total == 7
+    assert e.check(WHEEL_TORQUE_CMD_ID, _frame(0)) is E2EResult.OUT_OF_ORDER  # driver reset: 8 -> 0 is +8
+    assert e.check(WHEEL_TORQUE_CMD_ID, _frame(1)) is E2EResult.OK  # the new sequence is taken up
+    assert e.skipped_total == 0
     e.reset()
     assert e.check(WHEEL_TORQUE_CMD_ID, _frame(0)) is E2EResult.OK  # first frame after reset: no skip
-    assert e.skipped_total == 7
+    assert e.skipped_total == 0
 
 
 def test_rolling_counter_wraps() -> None:

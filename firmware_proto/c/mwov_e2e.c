@@ -65,6 +65,8 @@ void mwov_e2e_rx_init(struct mwov_e2e_rx *rx)
 {
     rx->last_counter = 0u;
     rx->has_last = false;
+    rx->rejected_counter = 0u;
+    rx->has_rejected = false;
     rx->skipped = 0u;
 }
 
@@ -82,10 +84,18 @@ enum mwov_e2e_status mwov_e2e_check(struct mwov_e2e_rx *rx, uint16_t can_id, con
         if (jump == 0u) {
             return MWOV_E2E_STALE;
         }
-        if ((jump > 1u) && (rx->skipped <= (UINT32_MAX - 15u))) {
+        if (jump > MWOV_E2E_MAX_DELTA) {
+            if (!rx->has_rejected || (((counter - rx->rejected_counter) & 0x0Fu) != 1u)) {
+                rx->rejected_counter = counter;
+                rx->has_rejected = true;
+                return MWOV_E2E_OUT_OF_ORDER;
+            }
+            /* two consecutive counters outside the window: a new sequence */
+        } else if ((jump > 1u) && (rx->skipped <= (UINT32_MAX - 15u))) {
             rx->skipped += (uint32_t)(jump - 1u);
         }
     }
+    rx->has_rejected = false;
     rx->last_counter = counter;
     rx->has_last = true;
     return MWOV_E2E_OK;

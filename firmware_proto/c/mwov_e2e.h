@@ -34,13 +34,18 @@ bool mwov_e2e_crc_ok(uint16_t can_id, const uint8_t *frame, size_t dlc);
 enum mwov_e2e_status {
     MWOV_E2E_OK = 0,      /* accept (possibly after a counter jump, see skipped) */
     MWOV_E2E_BAD_CRC = 1, /* reject: corrupted or sent under another ID */
-    MWOV_E2E_STALE = 2    /* reject: same counter as the last accepted frame (repeated) */
+    MWOV_E2E_STALE = 2,   /* reject: same counter as the last accepted frame (repeated) */
+    MWOV_E2E_OUT_OF_ORDER = 3 /* reject: counter 8..15 behind/ahead (a late frame); see re-sync */
 };
+
+#define MWOV_E2E_MAX_DELTA 7u /* largest accepted counter jump (AUTOSAR MaxDeltaCounter) */
 
 /* Receiver state, one per received CAN ID. Zero-initialise (or call mwov_e2e_rx_init). */
 struct mwov_e2e_rx {
     uint8_t last_counter;
     bool has_last;
+    uint8_t rejected_counter; /* counter of the last out-of-order frame, for re-sync */
+    bool has_rejected;
     uint32_t skipped; /* frames inferred lost from counter jumps (saturating) */
 };
 
@@ -48,8 +53,10 @@ void mwov_e2e_rx_init(struct mwov_e2e_rx *rx);
 
 /*
  * Check one received frame of the right DLC whose 4-bit counter (already unpacked) is `counter`.
- * CRC mismatch -> BAD_CRC (state unchanged); counter == last accepted -> STALE; otherwise OK, and a
- * jump of k > 1 (mod 16) adds k-1 to rx->skipped. The first frame is accepted without a skip.
+ * CRC mismatch -> BAD_CRC (state unchanged); counter == last accepted -> STALE; a jump k (mod 16) of
+ * 1..7 -> OK and k-1 is added to rx->skipped; 8..15 -> OUT_OF_ORDER, unless the counter follows the
+ * last out-of-order one by 1 (a new sequence after an outage or a reset: accepted). The first frame
+ * is accepted without a skip. Same rules as mwov_hil/protocol/e2e.py.
  */
 enum mwov_e2e_status mwov_e2e_check(struct mwov_e2e_rx *rx, uint16_t can_id, const uint8_t *frame,
                                     size_t dlc, uint8_t counter);

@@ -92,10 +92,12 @@ static void check_vector(size_t index, const struct mwov_test_vector *v)
 
 static void check_counter_logic(void)
 {
-    /* Frames of WheelTorqueCmd with counters 0, 1, 1 (stale), 4 (skip 2), 15 (skip 10), 0 (wrap). */
-    static const uint8_t counters[] = {0u, 1u, 1u, 4u, 15u, 0u};
-    static const enum mwov_e2e_status expected[] = {MWOV_E2E_OK, MWOV_E2E_OK, MWOV_E2E_STALE,
-                                                    MWOV_E2E_OK, MWOV_E2E_OK, MWOV_E2E_OK};
+    /* Frames of WheelTorqueCmd with counters 0, 1, 1 (stale), 4 (skip 2), 10 (skip 5), 3 (jump 9:
+       out of order), 4 (follows the rejected 3: re-sync), 5, 15 -> wrap is covered by 12, 13, 14, 15, 0. */
+    static const uint8_t counters[] = {0u, 1u, 1u, 4u, 10u, 3u, 4u, 5u, 12u, 13u, 14u, 15u, 0u};
+    static const enum mwov_e2e_status expected[] = {MWOV_E2E_OK, MWOV_E2E_OK, MWOV_E2E_STALE, MWOV_E2E_OK,
+                                                    MWOV_E2E_OK, MWOV_E2E_OUT_OF_ORDER, MWOV_E2E_OK, MWOV_E2E_OK,
+                                                    MWOV_E2E_OK, MWOV_E2E_OK, MWOV_E2E_OK, MWOV_E2E_OK, MWOV_E2E_OK};
     struct mwov_wheel_torque_cmd_t msg;
     struct mwov_e2e_rx rx;
     uint8_t frame[8];
@@ -111,7 +113,7 @@ static void check_counter_logic(void)
         expect(mwov_e2e_check(&rx, MWOV_WHEEL_TORQUE_CMD_FRAME_ID, frame, sizeof(frame), counters[i]) == expected[i],
                "e2e counter", "WheelTorqueCmd", i, "");
     }
-    expect(rx.skipped == 2u + 10u, "e2e skipped", "WheelTorqueCmd", 0u, "");
+    expect(rx.skipped == 2u + 5u + 6u, "e2e skipped", "WheelTorqueCmd", 0u, "");
     frame[0] ^= 0x01u; /* corrupted frame with a fresh counter: BAD_CRC, state unchanged */
     expect(mwov_e2e_check(&rx, MWOV_WHEEL_TORQUE_CMD_FRAME_ID, frame, sizeof(frame), 1u) == MWOV_E2E_BAD_CRC,
            "e2e bad crc", "WheelTorqueCmd", 0u, "");

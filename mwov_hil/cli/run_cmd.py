@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -35,6 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--emulator", dest="emulator", action="store_true", default=None,
                    help="also start the plant emulator on the given bus (e.g. -i socketcan -c vcan0)")
     g.add_argument("--no-emulator", dest="emulator", action="store_false", help="real drivers: start no emulator")
+    p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE",
+                   help="inject a fault in the plant emulator, repeatable (docs/faults.md), e.g. drop_rate=0.05")
     p.add_argument("--log-dir", default=None, help="where the MCAP log goes (default ./logs or $MWOV_HIL_LOG_DIR)")
     p.add_argument("--no-log", action="store_true", help="do not write an MCAP log")
     p.add_argument("--rerun", action="store_true", help="stream to Rerun live (batched, off the control thread)")
@@ -62,8 +65,6 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None:
         if not args.duration > 0:
             raise CliError(f"--duration must be > 0 s, got {args.duration}")
-        import dataclasses
-
         sc = dataclasses.replace(sc, duration_s=args.duration)
     if args.stale_periods < 1:
         raise CliError(f"--stale-periods must be >= 1, got {args.stale_periods}")
@@ -75,6 +76,17 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(str(e)) from None
     embedded = spec.interface is None and spec.channel is None and not spec.options and not BusSpec.configured()
     emulator = embedded or (args.emulator if args.emulator is not None else spec.interface == "virtual")
+    if args.fault:
+        if not emulator:
+            raise CliError("--fault needs the plant emulator (the embedded default, --emulator or -i virtual)")
+        if args.lockstep:
+            raise CliError("--fault needs real-time mode: in lockstep a lost frame would stall the run")
+        from plant_emulator.cli import parse_faults
+
+        try:
+            sc = dataclasses.replace(sc, faults=parse_faults(sc.faults, args.fault))
+        except ValueError as e:
+            raise CliError(str(e)) from None
     mode = "hil-lockstep" if args.lockstep else "hil"
 
     def say(level: str, text: str) -> None:

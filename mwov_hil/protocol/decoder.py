@@ -4,7 +4,7 @@ A receiver must survive anything a bus can deliver (other nodes' traffic, error 
 garbage by a bad adapter, a firmware with the wrong DBC), so :meth:`FrameDecoder.decode` returns
 None for every frame it does not accept and counts why. The counters always add up:
 
-    received == accepted + bad_crc + stale + wrong_dlc + unknown_id
+    received == accepted + bad_crc + stale + out_of_order + wrong_dlc + unknown_id
 
 Check order: unknown ID, then length (DLC), then CRC, then counter.
 """
@@ -31,6 +31,7 @@ class DecoderCounters:
     accepted: int = 0
     bad_crc: int = 0
     stale: int = 0
+    out_of_order: int = 0  # counter behind the last accepted one (a late, reordered frame)
     wrong_dlc: int = 0  # wrong length, or data that is not a bytes-like sequence of 0..255
     unknown_id: int = 0  # not one of the IDs this decoder accepts (incl. non-integer IDs)
     skipped: int = 0  # frames inferred lost from counter jumps
@@ -42,7 +43,7 @@ class DecoderCounters:
     @property
     def rejected(self) -> int:
         """All frames not accepted."""
-        return self.bad_crc + self.stale + self.wrong_dlc + self.unknown_id
+        return self.bad_crc + self.stale + self.out_of_order + self.wrong_dlc + self.unknown_id
 
 
 class FrameDecoder:
@@ -103,8 +104,12 @@ class FrameDecoder:
         v = int.from_bytes(payload, "little")
         e2e = self._e2e
         before = e2e.skipped_total
-        if e2e.check_counter(can_id, (v >> fl.counter_shift) & 0xF) is E2EResult.STALE:
-            c.stale += 1
+        res = e2e.check_counter(can_id, (v >> fl.counter_shift) & 0xF)
+        if res is not E2EResult.OK:
+            if res is E2EResult.STALE:
+                c.stale += 1
+            else:
+                c.out_of_order += 1
             return None
         c.skipped += e2e.skipped_total - before
         c.accepted += 1

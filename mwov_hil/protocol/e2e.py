@@ -4,13 +4,17 @@ Per CAN ID, the receiver remembers the counter of the last *accepted* frame:
 
 - CRC mismatch -> ``BAD_CRC`` (state unchanged: a corrupted frame tells us nothing).
 - counter == last accepted -> ``STALE`` (a repeated / replayed / stuck-sender frame).
-- counter == last + 1 (mod 16) -> ``OK``.
-- any other counter -> ``OK``, and ``(jump - 1)`` frames are added to ``skipped`` (jump taken mod 16).
-  A counter that restarts at 0 (driver reset) is just such a jump.
+- jump = counter - last (mod 16) in 1..MAX_DELTA (7) -> ``OK``; ``jump - 1`` frames are added to
+  ``skipped`` (inferred lost).
+- jump in 8..15 -> ``OUT_OF_ORDER``, rejected: most likely a frame that arrived late, behind newer ones
+  (jitter, reordering); accepting it would hand the receiver older data as if it were new and report
+  14 lost frames that were not lost. This is AUTOSAR E2E's MaxDeltaCounter check.
+- Re-synchronisation: a frame whose counter follows the last *rejected* out-of-order counter by one
+  starts a new sequence and is accepted. After a long outage (or a driver reset that restarts its
+  counter) the receiver therefore loses at most one frame.
 
-Limits (by design, as in AUTOSAR E2E profile 1): a 4-bit counter cannot tell "3 lost" from "19 lost",
-and an old frame replayed with a counter other than the last one is accepted as a jump. The first
-frame of an ID is accepted without a skip count.
+Limits: a 4-bit counter cannot tell "3 lost" from "19 lost". The first frame of an ID is accepted
+without a skip count.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from .crc import frame_crc
 __all__ = ["E2EResult", "E2EChecker", "RollingCounter"]
 
 COUNTER_MODULO = 16
+MAX_DELTA = 7  # largest counter jump accepted (up to 6 frames lost in a row)
 
 
 class E2EResult(enum.Enum):
@@ -32,6 +37,7 @@ class E2EResult(enum.Enum):
     OK = "ok"
     BAD_CRC = "bad_crc"
     STALE = "stale"
+    OUT_OF_ORDER = "out_of_order"
 
 
 class E2EChecker:
@@ -41,11 +47,12 @@ class E2EChecker:
     little-endian payload integer (``FrameLayout.counter_shift``). Every frame ends with its CRC byte.
     """
 
-    __slots__ = ("_shift", "_last", "skipped", "skipped_total")
+    __slots__ = ("_shift", "_last", "_rejected", "skipped", "skipped_total")
 
     def __init__(self, counter_shifts: Mapping[int, int]) -> None:
         self._shift: dict[int, int] = dict(counter_shifts)
         self._last: dict[int, int] = {}
+        self._rejected: dict[int, int] = {}  # counter of the last out-of-order frame, for re-sync
         #: Frames inferred lost from counter jumps, per CAN ID.
         self.skipped: Counter[int] = Counter()
         #: Sum of :attr:`skipped` over all IDs.
@@ -68,9 +75,16 @@ class E2EChecker:
             jump = (counter - last) % COUNTER_MODULO
             if jump == 0:
                 return E2EResult.STALE
-            if jump > 1:
+            if jump > MAX_DELTA:
+                prev = self._rejected.get(can_id)
+                if prev is None or (counter - prev) % COUNTER_MODULO != 1:
+                    self._rejected[can_id] = counter
+                    return E2EResult.OUT_OF_ORDER
+                # two consecutive counters outside the window: a new sequence (outage, reset)
+            elif jump > 1:
                 self.skipped[can_id] += jump - 1
                 self.skipped_total += jump - 1
+        self._rejected.pop(can_id, None)
         self._last[can_id] = counter
         return E2EResult.OK
 
@@ -78,8 +92,10 @@ class E2EChecker:
         """Forget the last counter of ``can_id`` (or of all IDs): the next frame is accepted as first."""
         if can_id is None:
             self._last.clear()
+            self._rejected.clear()
         else:
             self._last.pop(can_id, None)
+            self._rejected.pop(can_id, None)
 
 
 class RollingCounter:

@@ -53,6 +53,15 @@ class Session:
         argv = [PY, "-m", "plant_emulator", *spec.to_args(), "--scenario", c.scenario_arg, "--plant", c.scenario.plant.kind, "-q"]
         if c.node.lockstep:
             argv.append("--lockstep")
+        from dataclasses import fields
+
+        from mwov_hil.scenarios.faults import FaultConfig
+
+        default = FaultConfig()
+        for f in fields(FaultConfig):  # hand on faults given on our command line (the file's come with it)
+            v = getattr(c.scenario.faults, f.name)
+            if v != getattr(default, f.name) and v is not None:
+                argv += ["--fault", f"{f.name}={v}"]
         return argv + list(c.emulator_args)
 
     def open(self) -> ControllerNode:

@@ -18,7 +18,7 @@ class FaultConfig:
     delay_ms: float = 0.0  # extra latency of every frame the drivers send
     jitter_ms: float = 0.0  # plus a uniform random 0..jitter_ms (frames can overtake each other)
     duplicate_rate: float = 0.0  # probability that a sent frame goes out twice
-    reorder_rate: float = 0.0  # probability that a sent frame is held back behind the next one
+    reorder_rate: float = 0.0  # probability that a sent frame is held back behind the next one of its ID
     corrupt_rate: float = 0.0  # probability that one random payload bit of a sent frame flips
     silence_at_s: float | None = None  # pulled cable: from this time ...
     silence_ms: float = 0.0  # ... for this long the drivers send nothing and hear nothing
