@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import signal
 import sys
 import time
@@ -16,8 +17,15 @@ from mwov_hil.scenarios import ScenarioError, load_scenario
 from plant_emulator.emulator import EmulatorConfig, PlantEmulator
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad flags: one line `plant-emulator: error: ...` and exit 2, like mwov-hil (not the usage block)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="plant-emulator", description="Emulate the four motor drivers and the "
+    p = _Parser(prog="plant-emulator", description="Emulate the four motor drivers and the "
                                 "uncertain vehicle dynamics of the paper as a CAN node.")
     add_bus_arguments(p)
     p.add_argument("-s", "--scenario", default="case1", help="built-in scenario name or TOML file (default case1)")
@@ -63,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"plant-emulator: error: {msg}", file=sys.stderr)
         return 2
 
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        return fail(f"--duration must be a finite number > 0 s, got {args.duration}")
     try:
         sc = load_scenario(args.scenario)
         if args.plant:

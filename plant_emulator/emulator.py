@@ -57,8 +57,8 @@ class EmulatorConfig:
     bus_voltage_v: float = 24.0
 
     def __post_init__(self) -> None:
-        if not self.cmd_timeout_s > 0:
-            raise ValueError(f"command timeout must be > 0, got {self.cmd_timeout_s}")
+        if not (math.isfinite(self.cmd_timeout_s) and self.cmd_timeout_s > 0):  # inf would disable the watchdog
+            raise ValueError(f"command timeout must be > 0 s and finite, got {self.cmd_timeout_s}")
         if not self.status_rate_hz > 0:
             raise ValueError("status rate must be > 0")
         if self.truth_every < 1:
@@ -87,6 +87,8 @@ class PlantEmulator:
         self.last_cmd_wall: float | None = None
         self.watchdog_trips = 0
         self.frames_sent = 0
+        self.frames_rx = 0  # every frame read from the bus (drain / lockstep loop)
+        self.other_frames = 0  # error, remote and 29-bit frames (not protocol frames: CAN 2.0A only)
         self.send_errors = 0
         self.timeout_at_wall: float | None = None  # when the watchdog last tripped (for tests)
         self._stop = False
@@ -103,7 +105,8 @@ class PlantEmulator:
     # -- receive ------------------------------------------------------------------------------
     def handle(self, msg: can.Message, now: float) -> bool:
         """Process one received frame. Returns True for a valid torque command."""
-        if msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+            self.other_frames += 1
             return False
         m = self.decoder.decode(msg.arbitration_id, bytes(msg.data))
         if m is None:
@@ -129,6 +132,7 @@ class PlantEmulator:
             if int(m.command) == 1 and any(d.state == DriverState.ENABLED for d in self.drivers):
                 if not self.running:
                     self.running = True
+                    self.faults.armed = True
                     self.on_event("plant clock started")
                 self.last_cmd_wall = now  # the watchdog counts from the enable
         return False
@@ -138,6 +142,7 @@ class PlantEmulator:
         n = 0
         msg = self.bus.recv(timeout)
         while msg is not None:
+            self.frames_rx += 1
             if not self.faults.rx_lost(self.t_s):
                 n += self.handle(msg, now)
             msg = self.bus.recv(0.0)
@@ -267,6 +272,7 @@ class PlantEmulator:
             msg = self.bus.recv(min(0.02, max(0.0, next_status - now)))
             if msg is None:
                 continue
+            self.frames_rx += 1
             now = clock()
             if self.handle(msg, now):
                 if self.running:

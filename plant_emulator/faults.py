@@ -52,6 +52,7 @@ class FaultInjector:
         self._babble_acc = 0.0
         self.reset_done = False
         self.glitch_done = False
+        self.armed = False  # frame faults act only once the plant clock runs (the first ENABLE)
 
     # -- time windows (plant time t_s) ----------------------------------------------------------
     def silent(self, t_s: float) -> bool:
@@ -76,6 +77,8 @@ class FaultInjector:
 
     # -- the frames -----------------------------------------------------------------------------
     def rx_lost(self, t_s: float) -> bool:
+        if not self.armed:
+            return False
         if self.silent(t_s):
             self.stats.silenced_rx += 1
             return True
@@ -87,6 +90,8 @@ class FaultInjector:
     def tx(self, can_id: int, data: bytes, t_s: float, now: float) -> list[tuple[int, bytes]]:
         """Frames to put on the bus now for one frame the drivers want to send."""
         c, rng, st = self.cfg, self.rng, self.stats
+        if not self.armed:
+            return [(can_id, data)]
         if self.silent(t_s):
             st.silenced_tx += 1
             return []

@@ -40,6 +40,7 @@ from mwov_hil.protocol import (
     ClampStats,
     Command,
     DriverStatus,
+    FeedbackStatus,
     FrameDecoder,
     GroundTruthPose,
     HostCommand,
@@ -127,7 +128,7 @@ class ControllerNode:
         self.holds = 0
         self.hold_events = 0
         self.ride_through = 0
-        self.other_frames = 0  # error and remote frames (not protocol frames)
+        self.other_frames = 0  # error, remote and 29-bit frames (not protocol frames: CAN 2.0A only)
         self.fault = ""
         self.events: list[tuple[float, str, str]] = []
         self._truth: list[tuple[float, float, float, float]] = []
@@ -181,8 +182,8 @@ class ControllerNode:
             self.frames_rx += 1
             data = bytes(msg.data)
             log.can(time.time_ns(), msg.arbitration_id, data, False, int(msg.timestamp * 1e9) if msg.timestamp else None)
-            if msg.is_error_frame or msg.is_remote_frame:
-                self.other_frames += 1
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                self.other_frames += 1  # a 29-bit ID equal to one of ours is another node's frame
                 m = None
             else:
                 m = dec.decode(msg.arbitration_id, data)
@@ -256,6 +257,12 @@ class ControllerNode:
         if off:
             why = "; ".join(f"driver {d.node} {d.state_name}" + (f" ({d.fault_text()})" if d.fault_text() else "") for d in off)
             return "fault", why
+        # Feedback frames carry the drivers' fault bits at 1 kHz; a heartbeat announcing the fault may
+        # have been lost (e.g. inside a pulled-cable silence), so do not wait for the next one.
+        bad = [w for w in self.wheels if w.status & (FeedbackStatus.FAULT | FeedbackStatus.CMD_TIMEOUT)]
+        if bad:
+            return "fault", "; ".join(f"driver {w.node} reports " + ("command timeout" if w.status & FeedbackStatus.CMD_TIMEOUT else "a fault")
+                                      + " in its feedback" for w in bad)
         ages = [w.age(k) for w in self.wheels]
         worst = max(ages)
         if worst > self.cfg.stale_periods:
