@@ -102,3 +102,17 @@ def test_a_full_ring_drops_and_counts_never_blocks(tmp_path):
     run = load_run(s.path)
     assert run.summary["log_ring_dropped"] == log.dropped
     assert any("log ring full" in e.message for e in run.events)
+
+
+def test_no_spurious_drops_when_the_writer_keeps_up(tmp_path):
+    """Regression: read_seq written with struct.pack_into could be read as a transient 0 by the other
+    process (pack_into zero-fills before it writes), which looked like a full ring: ~1 drop per 100k."""
+    log = open_process_run_log(tmp_path, "x", "pid", mode="hil", config={}, attachments={})
+    n = 150_000
+    for k in range(n):
+        log.can(1_700_000_000_000_000_000 + k, 0x201, b"1234567", False)
+        if k % 20 == 0:
+            time.sleep(0.0001)  # ~80k records/s: the writer keeps up, the ring never fills
+    assert log.dropped == 0
+    s = log.close()
+    assert s.counts["/can/rx"] == n and s.dropped == 0

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
+import os
 import signal
 import sys
 import time
@@ -63,9 +65,18 @@ def run(args: argparse.Namespace) -> int:
     if args.controller not in CONTROLLERS:
         raise CliError(f"unknown controller {args.controller!r}; choose from {', '.join(CONTROLLERS)}")
     if args.duration is not None:
-        if not args.duration > 0:
-            raise CliError(f"--duration must be > 0 s, got {args.duration}")
+        if not (math.isfinite(args.duration) and args.duration > 0):
+            raise CliError(f"--duration must be > 0 s and finite, got {args.duration}")
         sc = dataclasses.replace(sc, duration_s=args.duration)
+    if sc.steps < 1:
+        raise CliError(f"a run of {sc.duration_s:g} s at {sc.rate_hz:g} Hz is less than one control period")
+    _check_memory(sc)
+    try:  # controller parameters from the scenario file: fail now, not after the children started
+        from mwov_hil.scenarios.build import build_stack
+
+        build_stack(sc, args.controller)
+    except ScenarioError as e:
+        raise CliError(str(e)) from None
     if args.stale_periods < 1:
         raise CliError(f"--stale-periods must be >= 1, got {args.stale_periods}")
     if not args.startup_timeout > 0:
@@ -190,6 +201,21 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
+def _check_memory(sc) -> None:
+    """The node keeps every cycle in memory (node.py: the cycle record plus 3 timing arrays): refuse a run
+    that cannot fit before anything starts, rather than fail (or be OOM-killed) with the drivers enabled."""
+    from mwov_hil.log.records import CYCLE_FIELDS
+
+    need = sc.steps * (len(CYCLE_FIELDS) + 3) * 8
+    try:
+        phys = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > phys // 2:
+        raise CliError(f"a run of {sc.duration_s:g} s at {sc.rate_hz:g} Hz keeps {need / 2**30:.3g} GiB of cycle records "
+                       f"in memory, more than half of this machine's {phys / 2**30:.3g} GiB; use a shorter --duration")
+
+
 def _start_rerun(args, sc, say):
     """Headless: a Rerun CLI receiver bound to 127.0.0.1 saving next to the log; with a display: the viewer."""
     import os
@@ -199,7 +225,10 @@ def _start_rerun(args, sc, say):
     from mwov_hil.log.rerun_live import has_display, launch_rerun
 
     log_dir = Path(args.log_dir or os.environ.get("MWOV_HIL_LOG_DIR", "logs"))
-    log_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CliError(f"cannot create log directory {log_dir}: {e.strerror or e}") from None
     viewer = has_display()
     save = None if viewer else log_dir / f"live_{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}_{sc.name}_{args.controller}.rrd"
     try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import os
 import sys
 import time
@@ -55,12 +56,12 @@ def _scenarios(args: argparse.Namespace) -> list[Scenario]:
             raise CliError(str(e)) from None
         changes = {}
         if args.rate is not None:
-            if not args.rate > 0:
-                raise CliError(f"--rate must be > 0 Hz, got {args.rate}")
+            if not (math.isfinite(args.rate) and args.rate > 0):
+                raise CliError(f"--rate must be > 0 Hz and finite, got {args.rate}")
             changes["rate_hz"] = args.rate
         if args.duration is not None:
-            if not args.duration > 0:
-                raise CliError(f"--duration must be > 0 s, got {args.duration}")
+            if not (math.isfinite(args.duration) and args.duration > 0):
+                raise CliError(f"--duration must be > 0 s and finite, got {args.duration}")
             changes["duration_s"] = args.duration
         plant_changes = {}
         if args.inertia is not None:
@@ -71,7 +72,10 @@ def _scenarios(args: argparse.Namespace) -> list[Scenario]:
             plant_changes["substeps"] = args.substeps
         if plant_changes:
             changes["plant"] = dataclasses.replace(sc.plant, **plant_changes)
-        out.append(dataclasses.replace(sc, **changes))
+        sc = dataclasses.replace(sc, **changes)
+        if sc.steps < 1:
+            raise CliError(f"{sc.name}: {sc.duration_s:g} s at {sc.rate_hz:g} Hz is less than one control period")
+        out.append(sc)
     return out
 
 
@@ -88,6 +92,13 @@ def run(args: argparse.Namespace) -> int:
         if p is not None and p not in PLANT_KINDS:
             raise CliError(f"unknown plant {p!r}; choose from {', '.join(PLANT_KINDS)}")
     jobs = [(sc if p is None else sc.with_plant(p), c) for sc in scenarios for p in plants for c in controllers]
+    from mwov_hil.scenarios.build import build_stack
+
+    for sc, c in jobs:  # controller parameters from a scenario file: fail before the first run, not during it
+        try:
+            build_stack(sc, c)
+        except ScenarioError as e:
+            raise CliError(str(e)) from None
     log_dir = None if args.no_log else (args.log_dir or Path(os.environ.get("MWOV_HIL_LOG_DIR") or "logs"))
     total_steps = sum(sc.steps for sc, _ in jobs)
     bar = Progress(total_steps, delay_s=1.0)

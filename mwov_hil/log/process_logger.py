@@ -37,6 +37,9 @@ F_CMD = struct.Struct("<q4dB")
 F_FB = struct.Struct("<q4d4d4B4B4i")
 F_TRUTH = struct.Struct("<q4d")
 LEVELS = ("debug", "info", "warning", "error", "fatal")
+#: slot = 16 header bytes + the largest payload (the cycle record), rounded up to 64 bytes
+SLOT_SIZE = (16 + max(f.size for f in (F_CAN, F_CYCLE, F_CMD, F_FB, F_TRUTH)) + 63) // 64 * 64
+assert all(16 + f.size <= SLOT_SIZE for f in (F_CAN, F_CYCLE, F_CMD, F_FB, F_TRUTH))
 
 
 class ProcessRunLogger:
@@ -116,7 +119,7 @@ def open_process_run_log(log_dir: Path, scenario: str, controller: str, *, mode:
                          attachments: Mapping[str, bytes], has_nn: bool | None = None,
                          rerun_url: str | None = None, slots: int = 1 << 15) -> ProcessRunLogger:
     """Start the writer process, create the MCAP file there, and return the control-side logger."""
-    ring = Ring.create(slots=slots)
+    ring = Ring.create(slot_size=SLOT_SIZE, slots=slots)
     req = {"log_dir": str(log_dir), "scenario": scenario, "controller": controller, "mode": mode,
            "config": config, "has_nn": has_nn, "rerun_url": rerun_url,
            "attachments": {k: base64.b64encode(v).decode() for k, v in attachments.items()}}

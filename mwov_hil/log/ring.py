@@ -7,9 +7,14 @@ priority inversion; a shorter switch interval did not help). So the writer runs 
 and the loop hands it records through this ring: one `struct.pack_into` per record, no syscall, no
 lock, no second thread in the control process.
 
-Protocol: slot i holds [commit u64][type u16][pad 6][payload]. The producer fills the payload, then
-writes commit = seq + 1, then advances write_seq; the consumer takes slot seq only when its commit
-equals seq + 1, and advances read_seq. A full ring drops the record and counts it.
+Protocol: slot i holds [commit u64][type u16][pad 6][payload]. The producer fills the payload and
+the type, then stores commit = seq + 1, then advances write_seq; the consumer takes slot seq only
+when its commit equals seq + 1, and advances read_seq. A full ring drops the record and counts it.
+
+The shared words (write_seq, read_seq, dropped, commit) are read and written through a memoryview
+cast to 'Q': one aligned 8-byte store or load each. Not with `struct.pack_into`: CPython zero-fills
+the target bytes before it writes the value, so the other process can read a transient 0 (measured:
+a read_seq of 0 made the producer believe the ring was full and drop records).
 """
 
 from __future__ import annotations
@@ -21,11 +26,9 @@ import tempfile
 import uuid
 
 MAGIC = 0x4D574F564C4F4731  # "MWOVLOG1"
-HEADER = 64  # magic, slot size, slots, write_seq @24, read_seq @32, dropped @40
-_HDR = struct.Struct("<QQQ")
-_U64 = struct.Struct("<Q")
-_SLOT_HDR = struct.Struct("<QH6x")
-W_OFF, R_OFF, D_OFF = 24, 32, 40
+HEADER = 64  # words: magic, slot size, slots, write_seq, read_seq, dropped
+W, R, D = 3, 4, 5  # word indexes in the header
+_TYPE = struct.Struct("<H")
 
 
 def shm_dir() -> str:
@@ -34,9 +37,13 @@ def shm_dir() -> str:
 
 class Ring:
     def __init__(self, path: str, mm: mmap.mmap, slot_size: int, slots: int) -> None:
+        if slot_size % 8 or slot_size < 24:
+            raise ValueError("slot size must be a multiple of 8 and at least 24")
         self.path, self.mm, self.slot, self.n = path, mm, slot_size, slots
-        self._w = _U64.unpack_from(mm, W_OFF)[0]
-        self._r = _U64.unpack_from(mm, R_OFF)[0]
+        self.q = memoryview(mm).cast("Q")  # the whole map as 8-byte words
+        self._w = self.q[W]
+        self._r = self.q[R]
+        self._pending = self._r
 
     @classmethod
     def create(cls, slot_size: int = 512, slots: int = 1 << 15) -> "Ring":
@@ -47,33 +54,38 @@ class Ring:
             mm = mmap.mmap(fd, HEADER + slot_size * slots)
         finally:
             os.close(fd)
-        _HDR.pack_into(mm, 0, MAGIC, slot_size, slots)
-        return cls(path, mm, slot_size, slots)
+        ring = cls(path, mm, slot_size, slots)
+        ring.q[0], ring.q[1], ring.q[2] = MAGIC, slot_size, slots
+        return ring
 
     @classmethod
     def attach(cls, path: str) -> "Ring":
         fd = os.open(path, os.O_RDWR)
         try:
-            size = os.fstat(fd).st_size
-            mm = mmap.mmap(fd, size)
+            mm = mmap.mmap(fd, os.fstat(fd).st_size)
         finally:
             os.close(fd)
-        magic, slot, n = _HDR.unpack_from(mm, 0)
+        magic, slot, n = struct.unpack_from("<QQQ", mm, 0)
         if magic != MAGIC:
+            mm.close()
             raise ValueError(f"{path} is not a log ring")
         return cls(path, mm, slot, n)
 
     # -- producer ---------------------------------------------------------------------------------
     def put(self, rtype: int, fmt: struct.Struct, *values) -> bool:
+        """Append one record (fmt.size must be <= slot size - 16; the callers' formats are checked
+        at import). Returns False, and counts, when the ring is full."""
+        q = self.q
         seq = self._w
-        if seq - _U64.unpack_from(self.mm, R_OFF)[0] >= self.n:
-            _U64.pack_into(self.mm, D_OFF, _U64.unpack_from(self.mm, D_OFF)[0] + 1)
+        if seq - q[R] >= self.n:
+            q[D] = q[D] + 1  # only the producer writes `dropped`
             return False
-        off = HEADER + (seq % self.n) * self.slot
+        off = 64 + (seq % self.n) * self.slot
         fmt.pack_into(self.mm, off + 16, *values)
-        _SLOT_HDR.pack_into(self.mm, off, seq + 1, rtype)
+        _TYPE.pack_into(self.mm, off + 8, rtype)
+        q[off >> 3] = seq + 1  # commit: the consumer may take the slot from now on
         self._w = seq + 1
-        _U64.pack_into(self.mm, W_OFF, seq + 1)
+        q[W] = seq + 1
         return True
 
     def put_bytes(self, rtype: int, blob: bytes) -> bool:
@@ -83,26 +95,26 @@ class Ring:
     # -- consumer ---------------------------------------------------------------------------------
     def take(self, limit: int = 10_000) -> list[tuple[int, int]]:
         """Up to `limit` committed records as (type, payload offset); call `release()` after use."""
+        q, mm = self.q, self.mm
         out = []
-        w = _U64.unpack_from(self.mm, W_OFF)[0]
+        w = q[W]
         r = self._r
         while r < w and len(out) < limit:
-            off = HEADER + (r % self.n) * self.slot
-            commit, rtype = _SLOT_HDR.unpack_from(self.mm, off)
-            if commit != r + 1:
+            off = 64 + (r % self.n) * self.slot
+            if q[off >> 3] != r + 1:
                 break
-            out.append((rtype, off + 16))
+            out.append((_TYPE.unpack_from(mm, off + 8)[0], off + 16))
             r += 1
         self._pending = r
         return out
 
     def release(self) -> None:
         self._r = self._pending
-        _U64.pack_into(self.mm, R_OFF, self._r)
+        self.q[R] = self._r
 
     @property
     def dropped(self) -> int:
-        return _U64.unpack_from(self.mm, D_OFF)[0]
+        return self.q[D]
 
     def read_bytes(self, off: int) -> bytes:
         (n,) = struct.unpack_from("<H", self.mm, off)
@@ -110,6 +122,7 @@ class Ring:
 
     def close(self, unlink: bool = False) -> None:
         try:
+            self.q.release()
             self.mm.close()
         except (BufferError, ValueError):
             pass

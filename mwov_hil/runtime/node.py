@@ -93,6 +93,7 @@ class RunResult:
     events: list[tuple[float, str, str]] = field(default_factory=list)
     stopped_by: str = "end"  # "end" | "signal" | "fault"
     fault: str = ""  # why a fault stop happened
+    wall_s: float = 0.0  # wall time of the loop
 
 
 class _NullLog:
@@ -337,8 +338,9 @@ class ControllerNode:
                 k += 1
         m = self._n
         timing = TimingStats.from_samples(starts[:m], self.dt, late[:m], comp[:m], loop.overruns, loop.skipped)
+        wall = float(starts[m - 1] - starts[0]) if m > 1 else 0.0
         return RunResult(self._rec[:m].copy(), np.array(self._truth).reshape(-1, 4), timing, self.counters(),
-                         list(self.events), stopped_by, self.fault)
+                         list(self.events), stopped_by, self.fault, wall)
 
     def _wait_lockstep(self, k: int) -> None:
         clock = time.monotonic

@@ -105,7 +105,7 @@ class Session:
                 for m in apply_realtime(self.cfg.rt_priority, self.cfg.cpu).messages:
                     if self.cfg.on_event:
                         self.cfg.on_event("info", m)
-            return self.node.run()
+            res = self.node.run()
         finally:
             self.node.shutdown()
             if self.cfg.rt_priority is not None:
@@ -115,6 +115,9 @@ class Session:
                     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
                 except OSError:
                     pass
+        # counters after the shutdown, so they include its frames (the log has them too)
+        res.counters = self.node.counters()
+        return res
 
     def close(self) -> None:
         """Safe stop: zero torque + DISABLE (node.shutdown), then the bus, then the children."""

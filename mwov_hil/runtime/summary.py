@@ -25,7 +25,8 @@ def summarize(res: RunResult, has_nn: bool, scenario: str, plant: str, controlle
         "fault": res.fault,
         "pose_source": "truth" if len(res.truth) else "estimate",
         **metrics,
-        "timing": dataclasses.asdict(res.timing),
+        "timing": {**dataclasses.asdict(res.timing), "wall_s": res.wall_s,
+                   "cycle_rate_hz": (len(res.cycles) - 1) / res.wall_s if res.wall_s > 0 else None},
         "counters": res.counters,
     }
 
@@ -36,10 +37,16 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(format_table([s]))
         lines.append(f"(errors against the {'emulator ground truth (100 Hz, interpolated)' if s['pose_source'] == 'truth' else 'odometry estimate'})")
     t = s["timing"]
-    lines.append(f"timing: {t['cycles']} cycles; period error p50/p99/max {t['period_error_p50_us']:.1f} / "
-                 f"{t['period_error_p99_us']:.1f} / {t['period_error_max_us']:.1f} us; compute p50/p99 "
-                 f"{t['compute_p50_us']:.1f} / {t['compute_p99_us']:.1f} us; overruns {t['overruns']} "
-                 f"({t['skipped']} deadlines skipped)")
+    if s.get("mode") == "hil-lockstep":
+        rate = t.get("cycle_rate_hz") or 0.0
+        lines.append(f"timing: {t['cycles']} cycles in lockstep (no deadlines: as fast as the plant answers), "
+                     f"{rate:.0f} cycles/s = {rate / 1000:.2f}x real time at 1 kHz; compute p50/p99 "
+                     f"{t['compute_p50_us']:.1f} / {t['compute_p99_us']:.1f} us")
+    else:
+        lines.append(f"timing: {t['cycles']} cycles; period error p50/p99/max {t['period_error_p50_us']:.1f} / "
+                     f"{t['period_error_p99_us']:.1f} / {t['period_error_max_us']:.1f} us; compute p50/p99 "
+                     f"{t['compute_p50_us']:.1f} / {t['compute_p99_us']:.1f} us; overruns {t['overruns']} "
+                     f"({t['skipped']} deadlines skipped)")
     c = s["counters"]
     d = c["decoder"]
     lines.append(f"frames: {c['frames_tx']} sent, {c['frames_rx']} received, {c['frames_rejected']} rejected "

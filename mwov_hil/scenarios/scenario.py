@@ -226,6 +226,8 @@ def scenario_from_mapping(data: Mapping[str, Any], source: str = "<mapping>", ba
         except ValueError as e:
             raise ScenarioError(f"[faults]: {e}") from None
     out = dataclasses.replace(sc, **changes)
+    if out.steps < 1:
+        raise ScenarioError(f"duration_s = {out.duration_s:g} s at rate_hz = {out.rate_hz:g} Hz is less than one control period")
     out.make_trajectory()  # fail now, with a clear message, rather than mid-run
     return out
 

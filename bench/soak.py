@@ -1,0 +1,118 @@
+"""Soak: a long run at 1 kHz, lockstep and real time, through the real CLI with logging on (issue 6).
+
+For each mode it runs `mwov-hil run --scenario case2 --duration D --json --log-dir TMP` (embedded hub
+and emulator, MCAP log from the writer process), samples the resident memory of the controller and
+every process under it every 10 s, then reads the log back and reports:
+  frames lost      counter gaps + out-of-order + stale + bad CRC seen by the controller (lockstep: must be 0)
+  overruns         deadlines missed by the control loop
+  RSS growth       controller RSS at the end minus after the first minute (leaks show up here)
+  log completeness cycles / CAN frames in the MCAP against what the run says it did
+
+Run: python bench/soak.py [--minutes 10] [--modes lockstep,realtime] [--rt 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from mwov_hil.analysis.reader import load_run
+
+
+def rss_kb(pid: int) -> int:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def descendants(pid: int) -> list[int]:
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            kids = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+        except OSError:
+            kids = []
+        for k in kids:
+            out.append(int(k))
+            todo.append(int(k))
+    return out
+
+
+def soak(mode: str, minutes: float, rt: int | None) -> dict:
+    d = Path(tempfile.mkdtemp(prefix=f"soak-{mode}-"))
+    argv = [sys.executable, "-m", "mwov_hil", "run", "--scenario", "case2", "--controller", "nnasmc-robust",
+            "--duration", str(minutes * 60), "--json", "-q", "--log-dir", str(d)]
+    if mode == "lockstep":
+        argv.append("--lockstep")
+    if rt is not None and mode == "realtime":
+        argv += ["--rt", str(rt)]
+    t0 = time.monotonic()
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    samples: list[tuple[float, int, int]] = []  # (t, controller RSS kB, all processes RSS kB)
+
+    def sample() -> None:
+        while p.poll() is None:
+            kids = descendants(p.pid)
+            samples.append((time.monotonic() - t0, rss_kb(p.pid), rss_kb(p.pid) + sum(rss_kb(k) for k in kids)))
+            time.sleep(10)
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    out, err = p.communicate()
+    wall = time.monotonic() - t0
+    if p.returncode != 0:
+        raise SystemExit(f"{mode}: run failed ({p.returncode}): {err[-2000:]}")
+    s = json.loads(out)
+    c, t = s["counters"], s["timing"]
+    dec = c["decoder"]
+    log = next(d.glob("*.mcap"))
+    run = load_run(log)
+    after_1min = [r for tt, r, _ in samples if tt >= 60] or [samples[-1][1]]
+    return {
+        "mode": mode, "wall_s": wall, "cycles": t["cycles"], "expected_cycles": int(minutes * 60 * 1000),
+        "lost": dec["skipped"] + dec["out_of_order"] + dec["stale"] + dec["bad_crc"] + dec["wrong_dlc"],
+        "skipped": dec["skipped"], "overruns": t["overruns"], "deadlines_skipped": t["skipped"],
+        "period_p99_us": t["period_error_p99_us"], "period_max_us": t["period_error_max_us"],
+        "holds": c["hold_events"], "rmse_pos_m": s["rmse_pos_m"],
+        "rss_start_mb": after_1min[0] / 1024, "rss_end_mb": samples[-1][1] / 1024 if samples else 0,
+        "rss_max_all_mb": max(a for _, _, a in samples) / 1024 if samples else 0,
+        "log_cycles": len(run.cycles), "log_can_tx": run.counts.get("/can/tx", 0), "frames_tx": c["frames_tx"],
+        "log_can_rx": run.counts.get("/can/rx", 0), "frames_rx": c["frames_rx"],
+        "log_dropped": run.summary.get("log_ring_dropped", 0), "log_mb": log.stat().st_size / 1e6,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--modes", default="lockstep,realtime")
+    ap.add_argument("--rt", type=int, default=None, help="SCHED_FIFO priority for the real-time controller")
+    a = ap.parse_args()
+    print(f"soak: {a.minutes:g} min per mode at 1 kHz, case 2, robust NNASMC, embedded hub + emulator, MCAP logging on; "
+          f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
+    for mode in a.modes.split(","):
+        r = soak(mode, a.minutes, a.rt)
+        print(f"\n[{mode}] {r['cycles']} of {r['expected_cycles']} cycles in {r['wall_s']:.0f} s wall")
+        print(f"  frames lost (gaps+out-of-order+stale+CRC+DLC): {r['lost']}   overruns: {r['overruns']} "
+              f"({r['deadlines_skipped']} deadlines skipped)   period error p99/max: {r['period_p99_us']:.0f} / {r['period_max_us']:.0f} us"
+              f"   holds: {r['holds']}   RMSE pos: {r['rmse_pos_m']:.4f} m")
+        print(f"  controller RSS: {r['rss_start_mb']:.1f} MB after 1 min -> {r['rss_end_mb']:.1f} MB at the end "
+              f"(growth {r['rss_end_mb'] - r['rss_start_mb']:+.1f} MB); all processes peak {r['rss_max_all_mb']:.0f} MB")
+        print(f"  log: {r['log_mb']:.0f} MB; cycles {r['log_cycles']}/{r['cycles']}, /can/tx {r['log_can_tx']}/{r['frames_tx']}, "
+              f"/can/rx {r['log_can_rx']}/{r['frames_rx']}, records dropped by the ring {r['log_dropped']}")
+
+
+if __name__ == "__main__":
+    main()
