@@ -274,7 +274,8 @@ class ControllerNode:
         return "", ""
 
     def run(self) -> RunResult:
-        """Run the trajectory. Returns the result; `shutdown()` must follow (in a finally block)."""
+        """Run the trajectory, then stop the drivers (`shutdown()`). Call `shutdown()` again in a
+        finally block: it covers the exits by exception and does nothing the second time."""
         clock = time.perf_counter
         n = self.steps
         starts = np.zeros(n)  # per executed cycle, in execution order
@@ -336,10 +337,15 @@ class ControllerNode:
                 if self.progress is not None and k % 100 == 0:
                     self.progress(k, n, self)
                 k += 1
+        # Zero torque and DISABLE first: the statistics below take tens of ms on a long run, longer
+        # than the drivers' 20 ms command watchdog. (Truth frames that arrive during the shutdown
+        # belong to no control cycle: keep only those of the run.)
+        n_truth = len(self._truth)
+        self.shutdown()
         m = self._n
         timing = TimingStats.from_samples(starts[:m], self.dt, late[:m], comp[:m], loop.overruns, loop.skipped)
         wall = float(starts[m - 1] - starts[0]) if m > 1 else 0.0
-        return RunResult(self._rec[:m].copy(), np.array(self._truth).reshape(-1, 4), timing, self.counters(),
+        return RunResult(self._rec[:m].copy(), np.array(self._truth[:n_truth]).reshape(-1, 4), timing, self.counters(),
                          list(self.events), stopped_by, self.fault, wall)
 
     def _wait_lockstep(self, k: int) -> None:

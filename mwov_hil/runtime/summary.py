@@ -53,6 +53,6 @@ def format_summary(s: dict[str, Any]) -> str:
                  f"(bad CRC {d['bad_crc']}, stale {d['stale']}, wrong DLC {d['wrong_dlc']}, unknown ID {d['unknown_id']}), "
                  f"{d['skipped']} lost (counter gaps); hold cycles {c['hold_cycles']}; torque clamps {c['clamped']}")
     lines.append(f"holds: {c['hold_events']} event(s), {c['hold_cycles']} cycles; ride-through cycles {c['ride_through_cycles']}; "
-                 f"encoder glitches rejected {sum(c['glitches_rejected'])}; error/remote frames {c['other_frames']}")
+                 f"encoder glitches rejected {sum(c['glitches_rejected'])}; error/remote/29-bit frames {c['other_frames']}")
     lines.append(f"ended: {s['stopped_by']}" + (f" ({s['fault']})" if s.get("fault") else ""))
     return "\n".join(lines)
