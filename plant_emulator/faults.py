@@ -112,9 +112,9 @@ class FaultInjector:
             held = self._behind.pop(can_id, None)
             if held is not None:
                 out.append((can_id, held))  # the held frame goes out after the newer one of its ID
+                st.reordered += 1  # counted when it is really late on the wire, not when held
             elif rng.random() < c.reorder_rate:
                 self._behind[can_id] = out.pop(0)[1]
-                st.reordered += 1
         if c.delay_ms or c.jitter_ms:
             due = now + (c.delay_ms + rng.random() * c.jitter_ms) / 1000.0
             for cid, d in out:
