@@ -9,6 +9,7 @@ frames, 1 cycle, 1 command, 1 feedback; truth at 100 Hz), a 10-minute log analys
 from __future__ import annotations
 
 import statistics
+import os
 import struct
 import sys
 import tempfile
@@ -123,6 +124,32 @@ def bench_cpu(d: Path, seconds: float = 5.0) -> dict:
     return {k: med(v) for k, v in out.items()}
 
 
+def _proc_cpu_s(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def bench_process_writer(d: Path, seconds: float = 5.0) -> dict:
+    """What `mwov-hil run` uses: the ring + the writer process (mwov_hil/log/process_logger.py)."""
+    from mwov_hil.log.process_logger import open_process_run_log
+
+    out = {k: [] for k in ("writer_pct", "ctl_pct", "calls_us", "lat99_on", "lat99_off", "dropped")}
+    for _ in range(REPEATS):
+        wall0, cpu0, lat0, _ = loop_1khz(NullLog(), seconds)
+        log = open_process_run_log(d, "bench", "nnasmc-robust", mode="hil", config={}, attachments={})
+        w0 = _proc_cpu_s(log.proc.pid)
+        wall1, cpu1, lat1, calls = loop_1khz(log, seconds)
+        w1 = _proc_cpu_s(log.proc.pid)
+        out["dropped"].append(log.dropped)
+        log.close()
+        out["writer_pct"].append(100 * (w1 - w0) / wall1)
+        out["ctl_pct"].append(100 * (cpu1 - cpu0 * wall1 / wall0) / wall1)
+        out["calls_us"].append(med(calls))
+        out["lat99_on"].append(np.percentile(lat1, 99))
+        out["lat99_off"].append(np.percentile(lat0, 99))
+    return {k: med(v) for k, v in out.items()}
+
+
 def make_long_log(d: Path, minutes: float) -> Path:
     """A log of `minutes` at 1 kHz with the realistic mix, written without a clock (50 ms chunks)."""
     start = time.time_ns()
@@ -189,6 +216,11 @@ def main() -> int:
         print(f"  loop lateness p50/p99: {c['lat50_off']:.0f}/{c['lat99_off']:.0f} us without logging, "
               f"{c['lat50_on']:.0f}/{c['lat99_on']:.0f} us with")
         print(f"  file size: {c['mb_per_min']:.1f} MB per minute of run ({c['b_per_msg']:.1f} B/message)")
+        p = bench_process_writer(d)
+        print("1 kHz loop, 5 s, the same mix through the shared-memory ring to the writer process (what `run` uses):")
+        print(f"  writer process CPU: {p['writer_pct']:.1f} % of one core; control process extra CPU: {p['ctl_pct']:.1f} %")
+        print(f"  control-thread cost of the logging calls: {p['calls_us']:.1f} us per cycle; ring drops {p['dropped']:.0f}")
+        print(f"  loop lateness p99: {p['lat99_off']:.0f} us without logging, {p['lat99_on']:.0f} us with")
         t0 = time.perf_counter()
         one = make_long_log(d, 1.0)
         stock = bench_stock_reader(one)
@@ -201,7 +233,8 @@ def main() -> int:
               f"(load_run {a['load_s']:.2f} s); mcap make_reader().iter_messages(topics=[/control], "
               f"log_time_order=False): {stock / 1e3:.0f} k messages/s")
         print(f"  time to analyse (load_run + metrics + timing + frames): {a['analyse_s']:.2f} s")
-        print(f"targets: logging < 10 % of a core: {'met' if c['writer_pct'] < 10 else 'MISSED'}; "
+        print(f"targets: logging < 10 % of a core: thread {'met' if c['writer_pct'] < 10 else 'MISSED'}, "
+              f"process {'met' if p['writer_pct'] + p['ctl_pct'] < 10 else 'MISSED'} (writer + control-side); "
               f"10-minute log < 10 s: {'met' if a['analyse_s'] < 10 else 'MISSED'}")
     print(f"bench wall time {time.perf_counter() - t_all:.0f} s")
     return 0

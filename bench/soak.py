@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from mwov_hil.analysis.reader import load_run
+from mwov_hil.log.records import CYCLE_FIELDS
 
 
 def rss_kb(pid: int) -> int:
@@ -50,7 +51,7 @@ def descendants(pid: int) -> list[int]:
     return out
 
 
-def soak(mode: str, minutes: float, rt: int | None) -> dict:
+def soak(mode: str, minutes: float, rt: int | None, cmd_timeout_ms: float | None = None) -> dict:
     d = Path(tempfile.mkdtemp(prefix=f"soak-{mode}-"))
     argv = [sys.executable, "-m", "mwov_hil", "run", "--scenario", "case2", "--controller", "nnasmc-robust",
             "--duration", str(minutes * 60), "--json", "-q", "--log-dir", str(d)]
@@ -58,6 +59,8 @@ def soak(mode: str, minutes: float, rt: int | None) -> dict:
         argv.append("--lockstep")
     if rt is not None and mode == "realtime":
         argv += ["--rt", str(rt)]
+    if cmd_timeout_ms is not None:
+        argv += ["--cmd-timeout-ms", str(cmd_timeout_ms)]
     t0 = time.monotonic()
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     samples: list[tuple[float, int, int]] = []  # (t, controller RSS kB, all processes RSS kB)
@@ -72,9 +75,11 @@ def soak(mode: str, minutes: float, rt: int | None) -> dict:
     th.start()
     out, err = p.communicate()
     wall = time.monotonic() - t0
-    if p.returncode != 0:
+    if p.returncode not in (0, 3):
         raise SystemExit(f"{mode}: run failed ({p.returncode}): {err[-2000:]}")
     s = json.loads(out)
+    if p.returncode == 3:
+        print(f"[{mode}] FAULT STOP after {wall:.0f} s: {s.get('fault')}")
     c, t = s["counters"], s["timing"]
     dec = c["decoder"]
     log = next(d.glob("*.mcap"))
@@ -87,6 +92,8 @@ def soak(mode: str, minutes: float, rt: int | None) -> dict:
         "period_p99_us": t["period_error_p99_us"], "period_max_us": t["period_error_max_us"],
         "holds": c["hold_events"], "rmse_pos_m": s["rmse_pos_m"],
         "rss_start_mb": after_1min[0] / 1024, "rss_end_mb": samples[-1][1] / 1024 if samples else 0,
+        # the node keeps every cycle (46 doubles) for the end-of-run summary: expected, not a leak
+        "records_mb": max(t["cycles"] - 60_000, 0) * len(CYCLE_FIELDS) * 8 / 2**20,
         "rss_max_all_mb": max(a for _, _, a in samples) / 1024 if samples else 0,
         "log_cycles": len(run.cycles), "log_can_tx": run.counts.get("/can/tx", 0), "frames_tx": c["frames_tx"],
         "log_can_rx": run.counts.get("/can/rx", 0), "frames_rx": c["frames_rx"],
@@ -99,17 +106,20 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--modes", default="lockstep,realtime")
     ap.add_argument("--rt", type=int, default=None, help="SCHED_FIFO priority for the real-time controller")
+    ap.add_argument("--cmd-timeout-ms", type=float, default=None, help="the emulated drivers' watchdog (default 20 ms)")
     a = ap.parse_args()
     print(f"soak: {a.minutes:g} min per mode at 1 kHz, case 2, robust NNASMC, embedded hub + emulator, MCAP logging on; "
-          f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
+          f"--rt {a.rt}, drivers' watchdog {a.cmd_timeout_ms or 20:g} ms; {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.2f}")
     for mode in a.modes.split(","):
-        r = soak(mode, a.minutes, a.rt)
+        r = soak(mode, a.minutes, a.rt, a.cmd_timeout_ms)
         print(f"\n[{mode}] {r['cycles']} of {r['expected_cycles']} cycles in {r['wall_s']:.0f} s wall")
         print(f"  frames lost (gaps+out-of-order+stale+CRC+DLC): {r['lost']}   overruns: {r['overruns']} "
               f"({r['deadlines_skipped']} deadlines skipped)   period error p99/max: {r['period_p99_us']:.0f} / {r['period_max_us']:.0f} us"
               f"   holds: {r['holds']}   RMSE pos: {r['rmse_pos_m']:.4f} m")
+        growth = r['rss_end_mb'] - r['rss_start_mb']
         print(f"  controller RSS: {r['rss_start_mb']:.1f} MB after 1 min -> {r['rss_end_mb']:.1f} MB at the end "
-              f"(growth {r['rss_end_mb'] - r['rss_start_mb']:+.1f} MB); all processes peak {r['rss_max_all_mb']:.0f} MB")
+              f"(growth {growth:+.1f} MB, of which {r['records_mb']:.1f} MB is the cycle record kept for the summary; "
+              f"unexplained {growth - r['records_mb']:+.1f} MB); all processes peak {r['rss_max_all_mb']:.0f} MB")
         print(f"  log: {r['log_mb']:.0f} MB; cycles {r['log_cycles']}/{r['cycles']}, /can/tx {r['log_can_tx']}/{r['frames_tx']}, "
               f"/can/rx {r['log_can_rx']}/{r['frames_rx']}, records dropped by the ring {r['log_dropped']}")
 

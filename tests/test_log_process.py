@@ -116,3 +116,13 @@ def test_no_spurious_drops_when_the_writer_keeps_up(tmp_path):
     assert log.dropped == 0
     s = log.close()
     assert s.counts["/can/rx"] == n and s.dropped == 0
+
+
+def test_a_record_that_does_not_fit_is_dropped_and_counted_never_raised(tmp_path):
+    log = open_process_run_log(tmp_path, "x", "pid", mode="hil", config={}, attachments={})
+    log.can(1, 0x201, b"123", False)
+    log.truth(2, "not a number", 0.0, 0.0, 0.0)  # wrong type: must not raise into the caller
+    log.wheel_feedback(3, [1.0] * 4, [1.0] * 4, [1] * 4, [999] * 4, [0] * 4)  # status is masked to a byte
+    assert log.dropped == 1
+    s = log.close()
+    assert s.counts["/can/rx"] == 1 and s.counts["/wheels/feedback"] == 1 and s.counts["/pose/truth"] == 0

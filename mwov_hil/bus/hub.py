@@ -178,8 +178,8 @@ class Hub:
         assert self._loop is not None
         now = self._loop.time()
         for c in self._clients:
-            if c is src or c.channel != src.channel or c.raw_after == float("inf"):
-                continue  # not this channel, or not in raw mode yet (it still waits for its < ok >)
+            if c is src or c.channel != src.channel or c.raw_after == float("inf") or c.transport.is_closing():
+                continue  # not this channel, not in raw mode yet (it waits for its < ok >), or gone
             if c.pending is not None:
                 if now < c.raw_after:
                     c.pending.append(out)

@@ -38,6 +38,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--emulator", dest="emulator", action="store_true", default=None,
                    help="also start the plant emulator on the given bus (e.g. -i socketcan -c vcan0)")
     g.add_argument("--no-emulator", dest="emulator", action="store_false", help="real drivers: start no emulator")
+    p.add_argument("--cmd-timeout-ms", type=float, default=None,
+                   help="the emulated drivers' command watchdog (default 20 ms; raise it on a VM that freezes for longer)")
     p.add_argument("--fault", action="append", default=[], metavar="KEY=VALUE",
                    help="inject a fault in the plant emulator, repeatable (docs/faults.md), e.g. drop_rate=0.05")
     p.add_argument("--log-dir", default=None, help="where the MCAP log goes (default ./logs or $MWOV_HIL_LOG_DIR)")
@@ -134,10 +136,17 @@ def run(args: argparse.Namespace) -> int:
             if rerun_srv is not None:
                 rerun_srv.stop()
             raise
+    emu_args = []
+    if args.cmd_timeout_ms is not None:
+        if not (0 < args.cmd_timeout_ms < 10_000):
+            raise CliError(f"--cmd-timeout-ms must be in (0, 10000) ms, got {args.cmd_timeout_ms}")
+        if not emulator:
+            raise CliError("--cmd-timeout-ms sets the plant emulator's watchdog; there is no emulator in this run")
+        emu_args = ["--cmd-timeout-ms", str(args.cmd_timeout_ms)]
     cfg = SessionConfig(args.scenario, sc, args.controller, spec, embedded, emulator,
                         NodeConfig(lockstep=args.lockstep, stale_periods=args.stale_periods,
                                    startup_timeout_s=args.startup_timeout),
-                        on_event=say, progress=progress, rt_priority=args.rt, cpu=args.cpu)
+                        emulator_args=emu_args, on_event=say, progress=progress, rt_priority=args.rt, cpu=args.cpu)
     session = Session(cfg, logger)
     stop = {"sig": None}
 

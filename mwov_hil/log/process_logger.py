@@ -58,9 +58,11 @@ class ProcessRunLogger:
         self.ring.put(T_CYCLE, F_CYCLE, t_ns, *values)
 
     def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
-        self.ring.put(T_CMD, F_CMD, t_ns, *torques_nm, counter)
+        self.ring.put(T_CMD, F_CMD, t_ns, *torques_nm, counter & 0xFF)
 
     def wheel_feedback(self, t_ns: int, angles_rad, velocities_rad_s, counters, status, age_cycles) -> None:
+        if isinstance(status, int):  # one status for all four wheels, as RunLogger accepts
+            status = (status, status, status, status)
         self.ring.put(T_FB, F_FB, t_ns, *angles_rad, *velocities_rad_s, *(c & 0xFF for c in counters),
                       *(s & 0xFF for s in status), *(max(-(1 << 31), min(a, (1 << 31) - 1)) for a in age_cycles))
 

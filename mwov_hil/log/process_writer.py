@@ -83,8 +83,10 @@ def main() -> int:
                 break
         if os.getppid() != parent:  # the controller was killed: finish what it handed us
             break
-        if n == 0:
-            time.sleep(0.002)
+        if n < 1000:
+            # Wake every 10 ms: ~80 records per wake-up at 1 kHz amortise the per-wake cost (the ring
+            # holds ~4 s; RunLogger's own thread still flushes the file every <= 100 ms).
+            time.sleep(0.01)
     while drain(ring, log):
         pass
     ring_dropped = max(ring_dropped, ring.dropped)

@@ -44,6 +44,7 @@ class Ring:
         self._w = self.q[W]
         self._r = self.q[R]
         self._pending = self._r
+        self.bad = 0  # records the producer could not pack (also counted in `dropped`)
 
     @classmethod
     def create(cls, slot_size: int = 512, slots: int = 1 << 15) -> "Ring":
@@ -81,7 +82,14 @@ class Ring:
             q[D] = q[D] + 1  # only the producer writes `dropped`
             return False
         off = 64 + (seq % self.n) * self.slot
-        fmt.pack_into(self.mm, off + 16, *values)
+        try:
+            fmt.pack_into(self.mm, off + 16, *values)
+        except (struct.error, TypeError, ValueError):
+            # A record that does not fit its format must never raise into the control loop:
+            # count it with the drops (the slot is not committed, so nothing half-written is read).
+            self.bad += 1
+            q[D] = q[D] + 1
+            return False
         _TYPE.pack_into(self.mm, off + 8, rtype)
         q[off >> 3] = seq + 1  # commit: the consumer may take the slot from now on
         self._w = seq + 1
