@@ -92,8 +92,10 @@ def soak(mode: str, minutes: float, rt: int | None, cmd_timeout_ms: float | None
         "period_p99_us": t["period_error_p99_us"], "period_max_us": t["period_error_max_us"],
         "holds": c["hold_events"], "rmse_pos_m": s["rmse_pos_m"],
         "rss_start_mb": after_1min[0] / 1024, "rss_end_mb": samples[-1][1] / 1024 if samples else 0,
-        # the node keeps every cycle (46 doubles) for the end-of-run summary: expected, not a leak
-        "records_mb": max(t["cycles"] - 60_000, 0) * len(CYCLE_FIELDS) * 8 / 2**20,
+        # what the node keeps by design for the end-of-run summary, per cycle after the first minute:
+        # the cycle record (46 doubles), three timing arrays (3 doubles) and, at 100 Hz, a truth tuple
+        # (~168 B: a 4-tuple of floats). Growth beyond that would be a leak.
+        "records_mb": max(t["cycles"] - 60_000, 0) * ((len(CYCLE_FIELDS) + 3) * 8 + 168 / 10) / 2**20,
         "rss_max_all_mb": max(a for _, _, a in samples) / 1024 if samples else 0,
         "log_cycles": len(run.cycles), "log_can_tx": run.counts.get("/can/tx", 0), "frames_tx": c["frames_tx"],
         "log_can_rx": run.counts.get("/can/rx", 0), "frames_rx": c["frames_rx"],
@@ -118,7 +120,7 @@ def main() -> None:
               f"   holds: {r['holds']}   RMSE pos: {r['rmse_pos_m']:.4f} m")
         growth = r['rss_end_mb'] - r['rss_start_mb']
         print(f"  controller RSS: {r['rss_start_mb']:.1f} MB after 1 min -> {r['rss_end_mb']:.1f} MB at the end "
-              f"(growth {growth:+.1f} MB, of which {r['records_mb']:.1f} MB is the cycle record kept for the summary; "
+              f"(growth {growth:+.1f} MB, of which {r['records_mb']:.1f} MB are the records the node keeps for the summary; "
               f"unexplained {growth - r['records_mb']:+.1f} MB); all processes peak {r['rss_max_all_mb']:.0f} MB")
         print(f"  log: {r['log_mb']:.0f} MB; cycles {r['log_cycles']}/{r['cycles']}, /can/tx {r['log_can_tx']}/{r['frames_tx']}, "
               f"/can/rx {r['log_can_rx']}/{r['frames_rx']}, records dropped by the ring {r['log_dropped']}")

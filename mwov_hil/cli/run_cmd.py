@@ -100,6 +100,11 @@ def run(args: argparse.Namespace) -> int:
             sc = dataclasses.replace(sc, faults=parse_faults(sc.faults, args.fault))
         except ValueError as e:
             raise CliError(str(e)) from None
+    if args.cmd_timeout_ms is not None:
+        if not (0 < args.cmd_timeout_ms < 10_000):
+            raise CliError(f"--cmd-timeout-ms must be in (0, 10000) ms, got {args.cmd_timeout_ms}")
+        if not emulator:
+            raise CliError("--cmd-timeout-ms sets the plant emulator's watchdog; there is no emulator in this run")
     mode = "hil-lockstep" if args.lockstep else "hil"
 
     def say(level: str, text: str) -> None:
@@ -123,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     logger = None
     rerun_srv = None
     if args.rerun and args.no_log:
-        raise CliError("--rerun streams from the log writer thread; it cannot be combined with --no-log")
+        raise CliError("--rerun streams from the log writer process; it cannot be combined with --no-log")
     if not args.no_log:
         from mwov_hil.control import make_inner
 
@@ -136,17 +141,11 @@ def run(args: argparse.Namespace) -> int:
             if rerun_srv is not None:
                 rerun_srv.stop()
             raise
-    emu_args = []
-    if args.cmd_timeout_ms is not None:
-        if not (0 < args.cmd_timeout_ms < 10_000):
-            raise CliError(f"--cmd-timeout-ms must be in (0, 10000) ms, got {args.cmd_timeout_ms}")
-        if not emulator:
-            raise CliError("--cmd-timeout-ms sets the plant emulator's watchdog; there is no emulator in this run")
-        emu_args = ["--cmd-timeout-ms", str(args.cmd_timeout_ms)]
     cfg = SessionConfig(args.scenario, sc, args.controller, spec, embedded, emulator,
                         NodeConfig(lockstep=args.lockstep, stale_periods=args.stale_periods,
                                    startup_timeout_s=args.startup_timeout),
-                        emulator_args=emu_args, on_event=say, progress=progress, rt_priority=args.rt, cpu=args.cpu)
+                        cmd_timeout_ms=args.cmd_timeout_ms, on_event=say, progress=progress, rt_priority=args.rt,
+                        cpu=args.cpu)
     session = Session(cfg, logger)
     stop = {"sig": None}
 

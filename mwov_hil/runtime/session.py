@@ -31,6 +31,7 @@ class SessionConfig:
     emulator: bool  # start an emulator on the given bus (in-process for virtual)
     node: NodeConfig = field(default_factory=NodeConfig)
     emulator_args: list[str] = field(default_factory=list)
+    cmd_timeout_ms: float | None = None  # the emulated drivers' watchdog (None: the emulator's 20 ms)
     on_event: Callable[[str, str], None] | None = None
     progress: Callable[[int, int, ControllerNode], None] | None = None
     rt_priority: int | None = None  # SCHED_FIFO for the control thread only, applied after every child started
@@ -53,6 +54,8 @@ class Session:
         argv = [PY, "-m", "plant_emulator", *spec.to_args(), "--scenario", c.scenario_arg, "--plant", c.scenario.plant.kind, "-q"]
         if c.node.lockstep:
             argv.append("--lockstep")
+        if c.cmd_timeout_ms is not None:
+            argv += ["--cmd-timeout-ms", str(c.cmd_timeout_ms)]
         from dataclasses import fields
 
         from mwov_hil.scenarios.faults import FaultConfig
@@ -87,7 +90,8 @@ class Session:
         from plant_emulator.emulator import EmulatorConfig, PlantEmulator
 
         self._emu_bus = open_bus(spec)
-        self._emu = PlantEmulator(self._emu_bus, self.cfg.scenario, EmulatorConfig(lockstep=self.cfg.node.lockstep))
+        kw = {} if self.cfg.cmd_timeout_ms is None else {"cmd_timeout_s": self.cfg.cmd_timeout_ms / 1000.0}
+        self._emu = PlantEmulator(self._emu_bus, self.cfg.scenario, EmulatorConfig(lockstep=self.cfg.node.lockstep, **kw))
         self._emu_thread = threading.Thread(target=self._emu.run, name="plant-emulator", daemon=True)
         self._emu_thread.start()
 
