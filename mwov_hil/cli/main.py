@@ -20,6 +20,7 @@ COMMANDS = [
     ("mwov_hil.cli.view_cmd", "view"),
     ("mwov_hil.cli.recover_cmd", "recover"),
     ("mwov_hil.cli.export_cmd", "export"),
+    ("mwov_hil.cli.replay_cmd", "replay"),
 ]
 
 

@@ -1,0 +1,41 @@
+"""`mwov-hil replay`: the pure controller, fed a run's logged wheel states, commands the same torques."""
+
+import json
+import subprocess
+import sys
+
+PY = sys.executable
+
+
+def sh(*args, cwd=None):
+    return subprocess.run([PY, "-m", "mwov_hil", *args], capture_output=True, text=True, timeout=300, cwd=cwd)
+
+
+def test_replay_of_a_hil_run_is_bit_identical_and_another_controller_is_not(tmp_path):
+    p = sh("run", "-i", "virtual", "--lockstep", "--scenario", "case2", "--duration", "2", "-q", "--log-dir", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    log = next(tmp_path.glob("*.mcap"))
+    r = sh("replay", str(log), "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["identical"] and res["max_abs_diff_nm"] == 0.0 and res["replayed"] == 2000
+    other = sh("replay", str(log), "--controller", "smc", "--json")
+    assert other.returncode == 1
+    o = json.loads(other.stdout)
+    assert not o["identical"] and o["max_abs_diff_nm"] > 0.1 and o["logged_controller"] == "nnasmc-robust"
+
+
+def test_replay_uses_the_attached_scenario_file(tmp_path):
+    sc = tmp_path / "mine.toml"
+    sc.write_text('base = "case1"\nname = "mine"\n[controller.nnasmc-robust]\ngamma = 120.0\n')
+    p = sh("sim", "--scenario", str(sc), "--controller", "nnasmc-robust", "--duration", "2", "--log-dir", str(tmp_path))
+    assert p.returncode == 0, p.stderr
+    log = next(tmp_path.glob("*.mcap"))
+    r = sh("replay", str(log), "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert json.loads(r.stdout)["identical"]  # with gamma = 120 from the file; the default 300 would differ
+
+
+def test_replay_bad_input():
+    r = sh("replay", "/nonexistent.mcap")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
