@@ -209,7 +209,7 @@ class Hub:
             raise HubError(f"cannot listen on {self.host}:{self.port}: {e.strerror or e}") from None
         self.port = self._server.sockets[0].getsockname()[1]
 
-    async def _serve(self, started: "asyncio.Future[None] | None" = None) -> None:
+    async def _serve(self) -> None:
         await self._start_server()
         self._ready.set()
         assert self._server is not None

@@ -136,7 +136,6 @@ class ControllerNode:
         self._stop_reason: str | None = None
         self._cycle = 0
         self._holding = False
-        self._hold_reason = ""
         self._hold_since = 0
         self._t_start = time.perf_counter()
         self.enabled_sent = False
@@ -286,57 +285,57 @@ class ControllerNode:
         zero = [0.0, 0.0, 0.0, 0.0]
         stopped_by = "end"
         self._pause_gc()
-        if True:  # (the GC stays paused until shutdown())
-            loop.start()
-            k = 0
-            while k < n:
-                if self._stop_reason:
-                    stopped_by = self._stop_reason
+        # (the GC stays paused until shutdown())
+        loop.start()
+        k = 0
+        while k < n:
+            if self._stop_reason:
+                stopped_by = self._stop_reason
+                break
+            if self.cfg.lockstep:
+                self._wait_lockstep(k)
+                lateness = 0.0
+            else:
+                k, lateness = loop.wait()
+                if k >= n:
                     break
-                if self.cfg.lockstep:
-                    self._wait_lockstep(k)
-                    lateness = 0.0
-                else:
-                    k, lateness = loop.wait()
-                    if k >= n:
-                        break
-                t0 = clock()
-                self._cycle = k
-                if not self.cfg.lockstep:
-                    self.poll(0.0)
-                action, reason = self._assess(k)
-                if action == "hold" and self._holding and (k - self._hold_since) * self.dt > self.cfg.max_hold_s:
-                    action, reason = "fault", f"{reason} for more than {self.cfg.max_hold_s:g} s"
-                if action == "fault":
-                    self.fault = reason
-                    self.send_torque(zero)
-                    self.event("error", f"fault stop at t = {k * self.dt:.3f} s: {reason}")
-                    stopped_by = "fault"
-                    break
-                if action == "hold":
-                    u = zero
-                    self.holds += 1
-                    if not self._holding:
-                        self._holding, self._hold_reason, self._hold_since = True, reason, k
-                        self.hold_events += 1
-                        self.event("warning", f"holding zero torque at t = {k * self.dt:.3f} s: {reason}")
-                else:
-                    if self._holding:
-                        self._holding = False
-                        self.event("info", f"resumed control at t = {k * self.dt:.3f} s")
-                    q = [w.angle_rad for w in wheels]
-                    qd = [w.velocity_rad_s for w in wheels]
-                    u = stack.step(k * self.dt, q, qd)
-                for w in wheels:
-                    w.fresh = False
-                self.send_torque(u)
-                c = clock() - t0
-                j = self._n
-                starts[j], late[j], comp[j] = t0, lateness, c
-                self._record(k, lateness, c, loop.last_skipped > 0, action == "hold", u)
-                if self.progress is not None and k % 100 == 0:
-                    self.progress(k, n, self)
-                k += 1
+            t0 = clock()
+            self._cycle = k
+            if not self.cfg.lockstep:
+                self.poll(0.0)
+            action, reason = self._assess(k)
+            if action == "hold" and self._holding and (k - self._hold_since) * self.dt > self.cfg.max_hold_s:
+                action, reason = "fault", f"{reason} for more than {self.cfg.max_hold_s:g} s"
+            if action == "fault":
+                self.fault = reason
+                self.send_torque(zero)
+                self.event("error", f"fault stop at t = {k * self.dt:.3f} s: {reason}")
+                stopped_by = "fault"
+                break
+            if action == "hold":
+                u = zero
+                self.holds += 1
+                if not self._holding:
+                    self._holding, self._hold_since = True, k
+                    self.hold_events += 1
+                    self.event("warning", f"holding zero torque at t = {k * self.dt:.3f} s: {reason}")
+            else:
+                if self._holding:
+                    self._holding = False
+                    self.event("info", f"resumed control at t = {k * self.dt:.3f} s")
+                q = [w.angle_rad for w in wheels]
+                qd = [w.velocity_rad_s for w in wheels]
+                u = stack.step(k * self.dt, q, qd)
+            for w in wheels:
+                w.fresh = False
+            self.send_torque(u)
+            c = clock() - t0
+            j = self._n
+            starts[j], late[j], comp[j] = t0, lateness, c
+            self._record(k, lateness, c, loop.last_skipped > 0, action == "hold", u)
+            if self.progress is not None and k % 100 == 0:
+                self.progress(k, n, self)
+            k += 1
         # Zero torque and DISABLE first: the statistics below take tens of ms on a long run, longer
         # than the drivers' 20 ms command watchdog. (Truth frames that arrive during the shutdown
         # belong to no control cycle: keep only those of the run.)
