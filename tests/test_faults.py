@@ -33,7 +33,11 @@ TRACK_BOUND_M = 0.01  # stated bound on position RMSE (t >= 2 s) under the non-f
 def run_with_fault(*faults: str, duration: float = 8.0, expect_code: int = 0):
     hub, port = start_hub()
     mon = Monitor(port)
+    # The drivers' watchdog at 100 ms, not 20: these tests check the controller's rules, and this VM can
+    # freeze for 20-44 ms (bench/soak.py). The 200 ms silence still trips it; the 20 ms watchdog itself
+    # is tested in test_hil_realtime.py.
     emu = Child("plant-emulator", [PY, "-m", "plant_emulator", *bus_args(port), "--scenario", "case2", "-q",
+                                   "--cmd-timeout-ms", "100",
                                    *(x for f in faults for x in ("--fault", f))], r"plant-emulator: ready", echo_stderr=False)
     emu.start()
     try:

@@ -23,7 +23,10 @@ from mwov_hil.protocol import (
 
 def test_realtime_30s_run_embedded_default_completes_with_timing_summary(tmp_path):
     p = subprocess.run([sys.executable, "-m", "mwov_hil", "run", "--scenario", "case2", "--controller", "nnasmc-robust",
-                        "--json", "-q", "--no-log"], capture_output=True, text=True, timeout=240, cwd=tmp_path)
+                        "--json", "-q", "--no-log",
+                        # this VM sometimes freezes for 20-44 ms (bench/soak.py): a 20 ms watchdog would end the
+                        # run by a (correct) fault stop. The watchdog has its own test below.
+                        "--cmd-timeout-ms", "100"], capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert p.returncode == 0, p.stderr[-3000:]
     s = json.loads(p.stdout)
     t = s["timing"]
