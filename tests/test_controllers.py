@@ -106,6 +106,17 @@ def test_stack_survives_nan_measurements_and_recovers():
 
 
 @pytest.mark.parametrize("name", sorted(CONTROLLERS))
+def test_every_controller_respects_the_torque_limit_where_it_binds(name):
+    """gen-limit (a 21 N m limit): in its first 5 s every controller asks for more than the limit, so the
+    guard must clamp (the largest torque is the limit exactly) and no logged torque exceeds it."""
+    r = run("gen-limit", name, duration_s=5.0)
+    limit = BUILTIN["gen-limit"].plant.torque_limit_nm
+    u = np.abs(r.block("u", 4)).max()
+    assert u <= limit and u == pytest.approx(limit, abs=1e-9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(CONTROLLERS))
 def test_every_controller_respects_the_torque_limit(name):
     r = run("case2", name)
     assert np.abs(r.block("u", 4)).max() <= BUILTIN["case2"].plant.torque_limit_nm
@@ -125,8 +136,16 @@ TRACK_BOUND_M = 0.15
 #: the generalisation scenarios (gen-*) have their own bounds in test_new_controllers.py: gen-limit
 #: (the torque limit binds) is beyond every controller's 0.15 m; the state-dependent class (ripple-*)
 #: is bench/ripple_study.py's and test_nnasmc_ripple.py's
-@pytest.mark.parametrize("scenario", sorted(s for s in BUILTIN if not s.startswith(("gen-", "ripple-"))))
-@pytest.mark.parametrize("controller", ["pid", "smc", "smc-sat", "smc-tanh", "nnasmc", "nnasmc-robust"])
+TRACKED = sorted(s for s in BUILTIN if not s.startswith(("gen-", "ripple-")))
+TRACKING = ["pid", "smc", "smc-sat", "smc-tanh", "nnasmc", "nnasmc-robust"]
+#: the fast lane's cells of the matrix: every controller on case2 (the runs the comparisons below share)
+#: and the shipped default on every scenario; the whole matrix runs in the slow tier (30 s runs each)
+LANE_CELLS = {("case2", c) for c in TRACKING} | {(s, "nnasmc-robust") for s in TRACKED}
+
+
+@pytest.mark.parametrize("controller, scenario", [
+    pytest.param(c, s, marks=() if (s, c) in LANE_CELLS else pytest.mark.slow) for s in TRACKED for c in TRACKING
+])
 def test_each_controller_tracks_each_scenario(scenario, controller):
     m = run(scenario, controller).metrics
     assert not m["diverged"]
@@ -135,8 +154,12 @@ def test_each_controller_tracks_each_scenario(scenario, controller):
     assert m["max_pos_m"] < 2 * TRACK_BOUND_M
 
 
-@pytest.mark.parametrize("scenario", ["case1", "case2"])
-@pytest.mark.parametrize("plant", ["paper", "mismatch"])
+@pytest.mark.parametrize("plant, scenario", [
+    ("paper", "case2"),  # the lane's: the runs of the tracking cells above, already computed
+    pytest.param("paper", "case1", marks=pytest.mark.slow),
+    pytest.param("mismatch", "case1", marks=pytest.mark.slow),
+    pytest.param("mismatch", "case2", marks=pytest.mark.slow),
+])
 def test_robust_nnasmc_beats_smc_and_pid(scenario, plant):
     rob = run(scenario, "nnasmc-robust", plant).metrics["rmse_pos_m"]
     smc = run(scenario, "smc", plant).metrics["rmse_pos_m"]
@@ -151,6 +174,7 @@ def test_robust_nnasmc_beats_smc_and_pid(scenario, plant):
     assert pid / rob > 1.5
 
 
+@pytest.mark.slow  # the paper's two 30 s cases (case2's runs are the lane's; case1's would be two more)
 def test_paper_nnasmc_is_no_better_than_smc_on_the_paper_cases():
     """The paper claims NNASMC < SMC in error; as specified, its network is mostly inactive (case 1)."""
     for scenario in ("case1", "case2"):

@@ -156,31 +156,55 @@ PAPER_OUTER_M = {"case1": 1.4e-3, "case2": 0.9e-3}
 FAST_OUTER_M = 0.1e-3
 
 
-@pytest.mark.parametrize("name", NEW)
-@pytest.mark.parametrize("scenario", ["case1", "case2"])
-@pytest.mark.parametrize("plant", ["paper", "mismatch"])
+# The targets are figures of the whole 30 s runs (on the first 5 s the paper loop's RMSE is ~2.2x its target:
+# the start-up transient). The fast lane runs one cell per controller and loop, each scenario and plant twice
+# (a Latin square); the whole matrix (16 runs of 30 s per loop) runs in the slow tier.
+_PAPER_CELLS = {("adrc", "case1", "paper"), ("dob", "case2", "mismatch"), ("smc-eso", "case1", "mismatch"),
+                ("nnasmc-eso", "case2", "paper")}
+_FAST_CELLS = {("adrc", "case2", "mismatch"), ("dob", "case1", "paper"), ("smc-eso", "case2", "paper"),
+               ("nnasmc-eso", "case1", "mismatch")}
+
+
+def _floor_matrix(lane: set) -> list:
+    """(plant, scenario, name) in the order (and with the ids) of stacked parametrize decorators."""
+    return [pytest.param(p, s, n, marks=() if (n, s, p) in lane else pytest.mark.slow)
+            for p in ("paper", "mismatch") for s in ("case1", "case2") for n in NEW]
+
+
+@pytest.mark.parametrize("plant, scenario, name", _floor_matrix(_PAPER_CELLS))
 def test_new_controllers_reach_the_paper_outer_loops_floor(name, scenario, plant):
     m = run(scenario, name, plant, "paper").metrics
     assert not m["diverged"] and m["rmse_pos_m"] < PAPER_OUTER_M[scenario]
 
 
-@pytest.mark.parametrize("name", NEW)
-@pytest.mark.parametrize("scenario", ["case1", "case2"])
-@pytest.mark.parametrize("plant", ["paper", "mismatch"])
+@pytest.mark.parametrize("plant, scenario, name", _floor_matrix(_FAST_CELLS))
 def test_new_controllers_with_the_fast_outer_loop_stay_under_a_tenth_of_a_millimetre(name, scenario, plant):
     m = run(scenario, name, plant, "fast").metrics
     assert not m["diverged"] and m["rmse_pos_m"] < FAST_OUTER_M
 
 
 def test_the_fast_outer_loop_lowers_even_the_paper_nnasmc_robust_error():
+    """On the first 5 s of case2 (measured: 0.41x the paper loop's RMSE; over 30 s 0.47x)."""
     assert (
-        run("case2", "nnasmc-robust", "paper", "fast").metrics["rmse_pos_m"]
-        < run("case2", "nnasmc-robust").metrics["rmse_pos_m"]
+        run("case2", "nnasmc-robust", "paper", "fast", duration_s=5.0).metrics["rmse_pos_m"]
+        < run("case2", "nnasmc-robust", duration_s=5.0).metrics["rmse_pos_m"]
     )
 
 
-def _step_moves(controller, plant="paper", **kw):
+#: the fast lane's gen-step: the 5 N m step at 2 s of a 5 s run instead of at 10 s of 30 s. What the step
+#: moves is the same to 0.1 % for the observers (nnasmc-eso 2.573 mm, dob 0.959 mm); the robust NNASMC,
+#: with less time to learn before the step, moves further (23.5-27.6 mm against 13.9-14.6 mm)
+SHORT_STEP = {"duration_s": 5.0, "step_at_s": 2.0}
+#: a property of the whole 30 s run (slow tier) and the same on its first 5 s (the fast lane)
+_WHOLE_OR_FIRST_5S = [pytest.param(None, id="30s", marks=pytest.mark.slow), pytest.param(5.0, id="5s")]
+
+
+def _step_moves(controller, plant="paper", short=None, **kw):
     sc = load_scenario("gen-step").with_plant(plant)
+    if short is not None:
+        dist = dataclasses.replace(sc.plant.disturbance, step_at_s=short["step_at_s"])
+        sc = dataclasses.replace(sc, duration_s=short["duration_s"],
+                                 plant=dataclasses.replace(sc.plant, disturbance=dist))
     no = dataclasses.replace(
         sc, plant=dataclasses.replace(sc.plant, disturbance=dataclasses.replace(sc.plant.disturbance, step_nm=0.0))
     )
@@ -190,30 +214,37 @@ def _step_moves(controller, plant="paper", **kw):
     return float(np.hypot(*(ea - eb).T).max())
 
 
+_GEN_STEP = [pytest.param(None, id="30s", marks=pytest.mark.slow), pytest.param(SHORT_STEP, id="5s")]
+
+
+@pytest.mark.parametrize("short", _GEN_STEP)
 @pytest.mark.parametrize("plant", ["paper", "mismatch"])
-def test_a_5nm_step_moves_the_observer_controllers_far_less_than_the_robust_nnasmc(plant):
+def test_a_5nm_step_moves_the_observer_controllers_far_less_than_the_robust_nnasmc(plant, short):
     """The target for the adaptive controller is < 1 mm. At the gains the grid chose (omega_o = 100, set
     by the chattering constraint) it is MISSED: measured 2.57 mm (the robust NNASMC: 13.9-14.6 mm).
     The test asserts what is measured, not the target."""
-    moved = _step_moves("nnasmc-eso", plant)
-    robust = _step_moves("nnasmc-robust", plant)
+    moved = _step_moves("nnasmc-eso", plant, short)
+    robust = _step_moves("nnasmc-robust", plant, short)
     print(f"{plant}: a 5 N m step moves nnasmc-eso by {moved * 1e3:.3f} mm, nnasmc-robust by {robust * 1e3:.3f} mm")
     assert 0.0 < moved < 3e-3 and moved < robust / 4
 
 
-def test_a_5nm_step_moves_a_faster_observer_by_less_than_a_millimetre():
+@pytest.mark.parametrize("short", _GEN_STEP)
+def test_a_5nm_step_moves_a_faster_observer_by_less_than_a_millimetre(short):
     """The price of the < 1 mm step target: omega_o = 200 (its chattering on the tuning set is ~1 %
     above today's, which is why the grid did not choose it). dob at its chosen gains also meets it."""
-    assert _step_moves("nnasmc-eso", omega_o=200.0) < 1e-3
-    assert _step_moves("dob") < 1e-3
+    assert _step_moves("nnasmc-eso", short=short, omega_o=200.0) < 1e-3
+    assert _step_moves("dob", short=short) < 1e-3
 
 
-def test_observers_are_not_wound_up_by_the_torque_limit():
-    """gen-limit: the limit binds; feeding the observer the applied torque keeps the ESO controllers
-    at least as good as the robust NNASMC there, and finite."""
+@pytest.mark.parametrize("duration_s", _WHOLE_OR_FIRST_5S)
+def test_observers_are_not_wound_up_by_the_torque_limit(duration_s):
+    """gen-limit: the limit binds (from the start: tests/test_controllers.py); feeding the observer the
+    applied torque keeps the ESO controllers at least as good as the robust NNASMC there, and finite."""
     for name in ("adrc", "smc-eso"):
-        m = run("gen-limit", name).metrics
-        assert not m["diverged"] and m["rmse_pos_m"] <= run("gen-limit", "nnasmc-robust").metrics["rmse_pos_m"]
+        m = run("gen-limit", name, duration_s=duration_s).metrics
+        robust = run("gen-limit", "nnasmc-robust", duration_s=duration_s).metrics["rmse_pos_m"]
+        assert not m["diverged"] and m["rmse_pos_m"] <= robust
 
 
 @pytest.mark.parametrize(
@@ -242,10 +273,13 @@ def test_nnasmc_eso_with_the_network_off_is_smc_eso_bit_for_bit():
     assert a.w_norm == 0.0
 
 
-def test_the_network_learns_the_state_dependent_disturbance_when_on():
+@pytest.mark.parametrize("duration_s", _WHOLE_OR_FIRST_5S)
+def test_the_network_learns_the_state_dependent_disturbance_when_on(duration_s):
     """gen-friction (Coulomb friction + roller ripple): with gamma > 0 the network takes over part of
-    what the observer sees, and the error falls (measured ratio in docs/paper-notes.md)."""
+    what the observer sees, and the error falls (measured ratio in docs/paper-notes.md: 0.91 over 30 s;
+    0.87 on the first 5 s, while it learns most)."""
     sc = load_scenario("gen-friction").with_outer("fast")
+    sc = sc if duration_s is None else dataclasses.replace(sc, duration_s=duration_s)
     off = simulate(sc, "nnasmc-eso").metrics["rmse_pos_m"]
     on = simulate(sc, "nnasmc-eso", overrides={"gamma": 5.0})
     print(
