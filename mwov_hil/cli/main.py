@@ -38,13 +38,18 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser of every command; given the command line, only its command's module is imported
+    when its first word names one (importing all fourteen costs ~0.6 s of CPU, more than a short
+    `sweep` or `sim` computes). `--help`, no command or an unknown one: every command, as before."""
     parser = _Parser(
         prog="mwov-hil", description="HIL CAN bridge, controllers and logger for a four-Mecanum-wheel vehicle."
     )
     parser.add_argument("--version", action="version", version=f"mwov-hil {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for module, _ in COMMANDS:
+    first = argv[0] if argv else None
+    wanted = [m for m, name in COMMANDS if name == first] or [m for m, _ in COMMANDS]
+    for module in wanted:
         importlib.import_module(module).add_parser(sub)
     return parser
 
@@ -71,8 +76,9 @@ def main(argv: list[str] | None = None) -> int:
         except (ValueError, OSError):  # not the main thread (tests call main() from threads)
             pass
     try:
-        parser = build_parser()  # imports every command: a signal can arrive in here
-        args = parser.parse_args(argv)
+        words = sys.argv[1:] if argv is None else argv
+        parser = build_parser(words)  # imports the command's module: a signal can arrive in here
+        args = parser.parse_args(words)
     except KeyboardInterrupt as e:
         signum = e.signum if isinstance(e, Terminated) else signal.SIGINT
         print(f"mwov-hil: interrupted ({signal.Signals(signum).name})", file=sys.stderr)

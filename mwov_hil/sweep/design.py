@@ -131,13 +131,28 @@ class Design:
         except ScenarioError as e:
             raise SweepError(f"run {r.run_id} ({r.label}): {e}") from None
 
-    def chunks(self) -> list[tuple[int, int, int]]:
-        """(variant, first point, end point) in a fixed order, each at most spec.chunk runs."""
+    def chunks(self, workers: int = 1, done: dict[int, list[tuple[int, int]]] | None = None
+               ) -> list[tuple[int, int, int]]:
+        """(variant, first point, end point) covering every point not in `done` ({variant: [(first,
+        end)]}, the finished chunks), in a fixed order: each stretch cut into equal pieces of at
+        most spec.chunk runs, as many as a multiple of `workers`, so that the workers finish
+        together (200 runs on 2 workers: 100 + 100, not 128 + 72 with one core idle for a third)."""
         out = []
         for v in range(len(self.variants)):
-            for a in range(0, self.points, self.spec.chunk):
-                out.append((v, a, min(a + self.spec.chunk, self.points)))
+            a = 0
+            for s, e in sorted((done or {}).get(v, [])) + [(self.points, self.points)]:
+                if s > a:
+                    out += [(v, x, y) for x, y in split(a, s, self.spec.chunk, workers)]
+                a = max(a, e)
         return out
+
+
+def split(a: int, b: int, chunk: int, workers: int = 1) -> list[tuple[int, int]]:
+    """[a, b) in n equal pieces (sizes differ by at most one) of at most `chunk` points, n a
+    multiple of `workers` where there are points enough."""
+    n = -(-(b - a) // chunk)
+    n = min(b - a, -(-n // max(1, workers)) * max(1, workers))
+    return [(a + i * (b - a) // n, a + (i + 1) * (b - a) // n) for i in range(n)] if n > 0 else []
 
 
 def _trajectory_kind(spec: SweepSpec) -> str:

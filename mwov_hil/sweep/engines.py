@@ -32,11 +32,18 @@ def default_workers() -> int:
 
 def run_local(spec: SweepSpec, todo: Sequence[Chunk], workers: int, backend: str, on_result: OnResult,
               math: str = "exact") -> None:
-    """workers == 1: in this process. Otherwise a spawn-started process pool, `workers` chunks in
-    flight at a time (plus one queued each), so a Ctrl-C loses at most the chunks being computed."""
+    """workers == 1: in this process. Otherwise `workers` processes, forked from this one once it
+    has loaded the compiled engines (forkpool.py) where fork is safe (Linux), else a spawn-started
+    process pool, `workers` chunks in flight at a time (plus one queued each); a Ctrl-C loses at
+    most the chunks being computed."""
     if workers <= 1:
         for c in todo:
             on_result(run_chunk(spec, c, backend, math))
+        return
+    from mwov_hil.sweep.forkpool import fork_available, run_forked
+
+    if fork_available():
+        run_forked(spec, todo, workers, backend, on_result, math)
         return
     ctx = multiprocessing.get_context("spawn")
     pending = list(todo)[::-1]

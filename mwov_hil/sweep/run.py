@@ -49,12 +49,11 @@ def run_sweep(spec: SweepSpec, out: Path, engine: str = "local", workers: int | 
         raise SweepError("--address goes with --engine dask")
     store = Store(out, spec, restart=restart)
     design = Design(spec)
-    chunks = design.chunks()
-    done = store.done()
-    todo = [c for c in chunks if (c[0], c[1]) not in done]
-    resumed = sum(c[2] - c[1] for c in chunks if (c[0], c[1]) in done)
-    stats = SweepStats(spec.total_runs, resumed)
     w = workers or default_workers()
+    done = store.done_ranges()
+    todo = design.chunks(w, done)
+    resumed = sum(e - a for rs in done.values() for a, e in rs)
+    stats = SweepStats(spec.total_runs, resumed)
     t0 = time.perf_counter()
 
     def on_result(res: dict[str, Any]) -> None:

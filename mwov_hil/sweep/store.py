@@ -113,6 +113,19 @@ class Store:
                 out.add((int(m.group(1)), int(m.group(2))))
         return out
 
+    def done_ranges(self) -> dict[int, list[tuple[int, int]]]:
+        """{variant: [(first point, end point)]} of every finished chunk (a part's end is its row
+        count, from its footer), so a sweep resumed with another chunking or worker count
+        computes exactly the points no part holds."""
+        _, pq = _pa()
+        out: dict[int, list[tuple[int, int]]] = {}
+        for f in self.parts.iterdir():
+            m = _PART.match(f.name)
+            if m:
+                a = int(m.group(2))
+                out.setdefault(int(m.group(1)), []).append((a, a + pq.read_metadata(f).num_rows))
+        return out
+
     def part_path(self, chunk: tuple[int, int, int]) -> Path:
         return self.parts / f"c-{chunk[0]:04d}-{chunk[1]:08d}.parquet"
 

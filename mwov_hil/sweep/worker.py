@@ -50,6 +50,26 @@ def _design(spec: SweepSpec) -> Design:
     return _DESIGNS[key]
 
 
+def preload(spec: SweepSpec, backend: str = "auto", math: str = "exact") -> None:
+    """Import the simulator and load every compiled engine the sweep's controllers use (numba's
+    cache load of an engine costs ~0.7 s of CPU in a fresh process): one 10 ms run of each
+    controller's first variant. The local engine calls this in the parent before it forks its
+    workers, so they inherit the loaded code instead of each loading it again."""
+    import dataclasses
+
+    from mwov_hil.sim.batch import simulate_batch
+
+    d = _design(spec)
+    seen: set[str] = set()
+    for v in range(len(d.variants)):
+        r = d.run(v, 0)
+        if r.controller in seen:
+            continue
+        seen.add(r.controller)
+        sc = dataclasses.replace(d.scenario(r), duration_s=0.01)
+        simulate_batch([sc], r.controller, backend=backend, math=math)
+
+
 def run_chunk(
     spec: SweepSpec, chunk: tuple[int, int, int], backend: str = "auto", math: str = "exact"
 ) -> dict[str, Any]:
