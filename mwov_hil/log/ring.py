@@ -29,6 +29,7 @@ from __future__ import annotations
 import mmap
 import os
 import struct
+from typing import Any, Callable
 
 from mwov_hil.fs import attach_shared_memory, shared_memory
 
@@ -94,6 +95,34 @@ class Ring:
         self._w = seq + 1
         q[W] = seq + 1
         return True
+
+    def writer(self, rtype: int, fmt: struct.Struct) -> Callable[..., bool]:
+        """`put(rtype, fmt, *values)` for one record type, with the ring's fields and the type's bytes
+        bound once: the loop puts ~10 records a cycle, and the lookups were a third of each put.
+        The same slot, the same order of stores (payload, type, commit, write_seq), the same drops."""
+        q, mm, n, slot, pack, tbytes = self.q, self.mm, self.n, self.slot, fmt.pack_into, _TYPE.pack(rtype)
+        if fmt.size > slot - 16:
+            raise ValueError(f"a {fmt.size}-byte record does not fit a {slot}-byte slot")
+
+        def put(*values: Any) -> bool:
+            seq = self._w
+            if seq - q[R] >= n:
+                q[D] = q[D] + 1
+                return False
+            off = 64 + (seq % n) * slot
+            try:
+                pack(mm, off + 16, *values)
+            except (struct.error, TypeError, ValueError):
+                self.bad += 1
+                q[D] = q[D] + 1
+                return False
+            mm[off + 8:off + 10] = tbytes
+            q[off >> 3] = seq + 1
+            self._w = seq + 1
+            q[W] = seq + 1
+            return True
+
+        return put
 
     def put_bytes(self, rtype: int, blob: bytes) -> bool:
         """Append a byte record of any length. It takes ceil(len / (slot size - 18)) consecutive

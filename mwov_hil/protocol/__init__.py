@@ -25,6 +25,8 @@ from .codec import (
     encode_host_command,
     encode_torque_command,
     encode_wheel_feedback,
+    feedback_encoder,
+    torque_command_encoder,
 )
 from .crc import crc8_j1850, frame_crc
 from .dbc import (
@@ -89,6 +91,8 @@ __all__ = [
     "encode_host_command",
     "encode_torque_command",
     "encode_wheel_feedback",
+    "feedback_encoder",
+    "torque_command_encoder",
     "frame_crc",
     "load_database",
     "node_mask",

@@ -47,6 +47,8 @@ __all__ = [
     "encode_driver_status",
     "encode_ground_truth_pose",
     "encode_values",
+    "feedback_encoder",
+    "torque_command_encoder",
     "pack_raw",
     "decode_message",
     "decode_torque_command",
@@ -153,6 +155,113 @@ def pack_raw(fl: FrameLayout, raw: dict[str, int], fill_crc: bool = True) -> byt
 
 
 # ---- encode, one function per message --------------------------------------------------------
+
+
+# ---- specialised encoders for the 1 kHz frames -----------------------------------------------
+# encode_values walks a layout's plan signal by signal (a loop, a tuple unpack and three mode tests per
+# signal); the emulator sends four WheelFeedback frames and the host one WheelTorqueCmd every period, so
+# these two take the plan's constants once and do encode_values' arithmetic written out: the same
+# operations in the same order (same rounding, clamping, NaN/inf handling and counting), so the same
+# bytes (tests/test_codec_specialised.py checks them against encode_values, clamps and NaN included).
+
+FeedbackEncoder = Callable[[float, float, int, int], bytes]
+TorqueEncoder = Callable[[float, float, float, float, int], bytes]
+
+
+def feedback_encoder(node: int, stats: ClampStats | None = None) -> FeedbackEncoder:
+    """``encode(angle_rad, velocity_rad_s, status, counter) -> bytes``: `encode_wheel_feedback` for one
+    node (the same bytes and counts in ``stats``), without building a WheelFeedback."""
+    fl = _layout(f"WheelFeedback{node}") if 1 <= node <= 4 else _bad_node(node)
+    (ma, sa, mska, _, _, _, _, ka, keya), (mv, sv, mskv, lov, hiv, rlov, rhiv, kv, keyv), \
+        (ms, ss, msks, _, _, rlos, rhis, _, keys) = fl.encode_plan
+    if (ma, mv, ms) != ("wrap", "clamp", "exact"):
+        raise RuntimeError(f"{fl.name}: signal modes {(ma, mv, ms)}, the specialised encoder wants wrap, clamp, exact")
+    st = DEFAULT_CLAMP_STATS if stats is None else stats
+    cs, fid, n, byte, crc, inf, ninf = fl.counter_shift, fl.frame_id, fl.dlc - 1, _BYTE, frame_crc, math.inf, -math.inf
+    index = operator.index
+
+    def encode(angle_rad: float, velocity_rad_s: float, status: int, counter: int) -> bytes:
+        v = (index(counter) & 0xF) << cs
+        q = float(angle_rad) / ka
+        if q != q or q in (inf, ninf):
+            st.non_finite[keya] += 1
+            raw = 0
+        else:
+            raw = round(q)
+        v |= (raw & mska) << sa
+        x = velocity_rad_s
+        if type(x) is not float:
+            x = float(x)
+        if x > hiv:
+            st.clamped[keyv] += 1
+            raw = rhiv
+        elif x < lov:
+            st.clamped[keyv] += 1
+            raw = rlov
+        elif x != x:
+            st.non_finite[keyv] += 1
+            raw = 0
+        else:
+            raw = round(x / kv)
+        v |= (raw & mskv) << sv
+        try:
+            raw = index(status)
+        except TypeError:
+            raise TypeError(f"{keys} must be an integer, got {status!r}") from None
+        if not rlos <= raw <= rhis:
+            raise ValueError(f"{keys} = {raw} outside {rlos}..{rhis}")
+        v |= (raw & msks) << ss
+        payload = v.to_bytes(n, "little")
+        return payload + byte[crc(fid, payload)]
+
+    return encode
+
+
+def torque_command_encoder(stats: ClampStats | None = None) -> TorqueEncoder:
+    """``encode(t1, t2, t3, t4, counter) -> bytes``: `encode_torque_command` (the same bytes and counts in
+    ``stats``), without building a TorqueCommand."""
+    fl = _layout("WheelTorqueCmd")
+    plan = fl.encode_plan
+    if tuple(p[0] for p in plan) != ("clamp",) * 4 or len({(p[2], p[3], p[4], p[5], p[6], p[7]) for p in plan}) != 1:
+        raise RuntimeError(f"{fl.name}: the specialised encoder expects four like clamped signals")
+    _, _, mask, lo, hi, rlo, rhi, k, _ = plan[0]
+    shifts = tuple(p[1] for p in plan)
+    keys = tuple(p[8] for p in plan)
+    st = DEFAULT_CLAMP_STATS if stats is None else stats
+    cs, fid, n, byte, crc, index = fl.counter_shift, fl.frame_id, fl.dlc - 1, _BYTE, frame_crc, operator.index
+
+    def one(x: float, i: int) -> int:  # (the rare path: a clamp or NaN, counted)
+        if x > hi:
+            st.clamped[keys[i]] += 1
+            return rhi
+        if x < lo:
+            st.clamped[keys[i]] += 1
+            return rlo
+        st.non_finite[keys[i]] += 1
+        return 0
+
+    s1, s2, s3, s4 = shifts
+
+    def encode(t1: float, t2: float, t3: float, t4: float, counter: int) -> bytes:
+        v = (index(counter) & 0xF) << cs
+        if type(t1) is not float:
+            t1 = float(t1)
+        if type(t2) is not float:
+            t2 = float(t2)
+        if type(t3) is not float:
+            t3 = float(t3)
+        if type(t4) is not float:
+            t4 = float(t4)
+        # in range (NaN fails both tests): encode_values' round(x / scale); else its clamp/NaN branch, in order
+        r1 = round(t1 / k) if lo <= t1 <= hi else one(t1, 0)
+        r2 = round(t2 / k) if lo <= t2 <= hi else one(t2, 1)
+        r3 = round(t3 / k) if lo <= t3 <= hi else one(t3, 2)
+        r4 = round(t4 / k) if lo <= t4 <= hi else one(t4, 3)
+        v |= (r1 & mask) << s1 | (r2 & mask) << s2 | (r3 & mask) << s3 | (r4 & mask) << s4
+        payload = v.to_bytes(n, "little")
+        return payload + byte[crc(fid, payload)]
+
+    return encode
 
 
 def encode_host_command(msg: HostCommand, stats: ClampStats | None = None) -> bytes:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import operator
 from collections.abc import Iterable
+from typing import Any, Protocol
 from dataclasses import asdict, dataclass
 
 from .codec import frame_builders
@@ -20,7 +21,14 @@ from .crc import frame_crc
 from .e2e import E2EChecker, E2EResult
 from .messages import Message
 
-__all__ = ["DecoderCounters", "FrameDecoder"]
+__all__ = ["DecoderCounters", "FrameDecoder", "Frame"]
+
+
+class Frame(Protocol):
+    """What `FrameDecoder.decode_batch` reads of a frame (a python-can Message has both)."""
+
+    arbitration_id: Any
+    data: Any
 
 
 @dataclass
@@ -115,3 +123,38 @@ class FrameDecoder:
         c.accepted += 1
         return build(v)
 
+    def decode_batch(self, frames: Iterable[Frame]) -> list[Message | None]:
+        """`decode(f.arbitration_id, f.data)` for each frame, in order (one entry per frame, None where
+        `decode` would return None; the same counters, in the same order).
+
+        One call for a cycle's frames: the common case (an int ID in the table, bytes of the right
+        length, a good CRC, the next counter) is written out here with the tables in locals; anything
+        else goes through `decode` itself."""
+        c, table, e2e, decode = self.counters, self._table, self._e2e, self.decode
+        check, crc_of, from_bytes, ok = e2e.check_counter, frame_crc, int.from_bytes, E2EResult.OK
+        out: list[Message | None] = []
+        for f in frames:
+            can_id, data = f.arbitration_id, f.data
+            if type(data) is bytearray:  # (python-can's own Message keeps a bytearray)
+                data = bytes(data)
+            entry = table.get(can_id) if type(can_id) is int else None
+            if entry is None or type(data) is not bytes or len(data) != entry[0].dlc \
+                    or crc_of(can_id, data[:-1]) != data[-1]:
+                out.append(decode(can_id, data))  # (rejected or unusual: the general path counts it)
+                continue
+            fl, build = entry
+            c.received += 1
+            v = from_bytes(data, "little")
+            before = e2e.skipped_total
+            res = check(can_id, (v >> fl.counter_shift) & 0xF)
+            if res is not ok:
+                if res is E2EResult.STALE:
+                    c.stale += 1
+                else:
+                    c.out_of_order += 1
+                out.append(None)
+                continue
+            c.skipped += e2e.skipped_total - before
+            c.accepted += 1
+            out.append(build(v))
+        return out
