@@ -42,10 +42,9 @@ from mwov_hil.protocol import (
     FrameDecoder,
     HostCommand,
     RollingCounter,
-    TorqueCommand,
     WheelFeedback,
     encode_host_command,
-    encode_torque_command,
+    torque_command_encoder,
 )
 from mwov_hil.protocol.busload import ScheduledMessage, steady_schedule
 from mwov_hil.protocol.dbc import DBC_PATH
@@ -86,6 +85,7 @@ class NativeDrive(DriveSystem):
         self.cmd_counter = RollingCounter()
         self.host_counter = RollingCounter()
         self.clamp = ClampStats()
+        self._encode_torque = torque_command_encoder(self.clamp)  # encode_torque_command's bytes, specialised
         self.enabled_sent = False
         self._deactivated = False
         self._cycle = 0
@@ -129,22 +129,24 @@ class NativeDrive(DriveSystem):
     def write(self, torques_nm: Sequence[float]) -> None:
         assert self.io is not None
         t = [0.0] * 4
-        sign = self.wheel_map.sign
-        for i in range(4):
-            t[self._slot[i]] = sign[i] * torques_nm[i]
+        sign, slot = self.wheel_map.sign, self._slot
+        t[slot[0]] = sign[0] * torques_nm[0]
+        t[slot[1]] = sign[1] * torques_nm[1]
+        t[slot[2]] = sign[2] * torques_nm[2]
+        t[slot[3]] = sign[3] * torques_nm[3]
         c = self.cmd_counter.next()
-        self.io.send(WHEEL_TORQUE_CMD_ID, encode_torque_command(TorqueCommand((t[0], t[1], t[2], t[3]), c), self.clamp))
+        self.io.send(WHEEL_TORQUE_CMD_ID, self._encode_torque(t[0], t[1], t[2], t[3], c))
         self.last_cmd_counter = c
 
     def poll(self, timeout_s: float, cycle: int) -> int:
         assert self.io is not None
         self._cycle = cycle
         msgs = self.io.recv(timeout_s)
+        if not msgs:
+            return 0
         n = 0
-        dec, sign, wheel_of = self.decoder, self.wheel_map.sign, self._wheel_of_node
-        for msg in msgs:
-            data = msg.data
-            m = dec.decode(msg.arbitration_id, data if type(data) is bytes else bytes(data))
+        sign, wheel_of = self.wheel_map.sign, self._wheel_of_node
+        for m in self.decoder.decode_batch(msgs):  # the cycle's frames in one call (FrameDecoder.decode's checks)
             if m is None:
                 continue
             n += 1

@@ -59,6 +59,9 @@ class ProcessRunLogger:
         self._closed: LogSummary | None = None
         self._final_dropped = 0
         self._names: dict[str, bytes] = {}  # bus name -> its bytes (encoded once, not once per frame)
+        w = ring.writer
+        self._put_can, self._put_cycle = w(T_CAN, F_CAN), w(T_CYCLE, F_CYCLE)
+        self._put_cmd, self._put_fb = w(T_CMD, F_CMD), w(T_FB, F_FB)
 
     # -- the hot path: one pack_into each ---------------------------------------------------------
     def can(self, t_ns: int, can_id: int, data: bytes, tx: bool, bus_t_ns: int | None = None, flags: int = -1,
@@ -66,14 +69,14 @@ class ProcessRunLogger:
         name = self._names.get(bus)  # a channel name is at most 63 bytes here (loopback's limit is 64 characters)
         if name is None:
             name = self._names[bus] = bus.encode()
-        self.ring.put(T_CAN, F_CAN, t_ns, can_id, tx, len(data), -1 if bus_t_ns is None else bus_t_ns, data,
+        self._put_can(t_ns, can_id, tx, len(data), -1 if bus_t_ns is None else bus_t_ns, data,
                       flags, dlc, len(name), name)
 
     def cycle(self, t_ns: int, values: tuple) -> None:
-        self.ring.put(T_CYCLE, F_CYCLE, t_ns, *values)
+        self._put_cycle(t_ns, *values)
 
     def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
-        self.ring.put(T_CMD, F_CMD, t_ns, *torques_nm, counter & 0xFF)
+        self._put_cmd(t_ns, *torques_nm, counter & 0xFF)
 
     def wheel_feedback(self, t_ns: int, angles_rad, velocities_rad_s, counters, status, age_cycles) -> None:
         if isinstance(status, int):  # one status for all four wheels, as RunLogger accepts
@@ -84,7 +87,7 @@ class ProcessRunLogger:
             g0, g1, g2, g3 = age_cycles
             lo, hi = _I32_MIN, _I32_MAX
             if lo <= g0 <= hi and lo <= g1 <= hi and lo <= g2 <= hi and lo <= g3 <= hi:
-                self.ring.put(T_FB, F_FB, t_ns, *angles_rad, *velocities_rad_s, c0 & 0xFF, c1 & 0xFF, c2 & 0xFF,
+                self._put_fb(t_ns, *angles_rad, *velocities_rad_s, c0 & 0xFF, c1 & 0xFF, c2 & 0xFF,
                               c3 & 0xFF, s0 & 0xFF, s1 & 0xFF, s2 & 0xFF, s3 & 0xFF, g0, g1, g2, g3)
                 return
         except (TypeError, ValueError):

@@ -31,9 +31,8 @@ from mwov_hil.protocol import (
     HostCommand,
     RollingCounter,
     TorqueCommand,
-    WheelFeedback,
     encode_driver_status,
-    encode_wheel_feedback,
+    feedback_encoder,
 )
 from plant_emulator.devices.base import DeviceSet
 
@@ -131,6 +130,10 @@ class NativeDevices(DeviceSet):
         self._wheel_of_node = {n: i for i, n in enumerate(m.ids)}
         self.decoder = FrameDecoder({HOST_COMMAND_ID, WHEEL_TORQUE_CMD_ID})
         self.fb_counters = [RollingCounter() for _ in range(4)]
+        # encode_wheel_feedback per node with the layout's constants taken once (the same bytes): the four
+        # feedback frames of every period were the emulator's largest cost
+        self._fb_encode = [feedback_encoder(d.node) for d in self.drivers]
+        self._fb_ids = [WHEEL_FEEDBACK_IDS[d.node - 1] for d in self.drivers]
         self.st_counters = [RollingCounter() for _ in range(4)]
         self.protocol_version = protocol_version
         self.temperature_c = temperature_c
@@ -197,13 +200,12 @@ class NativeDevices(DeviceSet):
     # -- transmit -------------------------------------------------------------------------------
     def send_feedback(self, q_rad: Sequence[float], w_rad_s: Sequence[float], k: int,
                       glitch: dict[int, float] | None = None) -> None:
-        sign = self.wheel_map.sign
+        sign, enc, ids, counters, send = self.wheel_map.sign, self._fb_encode, self._fb_ids, self.fb_counters, self.send
         for i, d in enumerate(self.drivers):
             angle = sign[i] * q_rad[i]
             if glitch and i in glitch:
                 angle += glitch[i]  # a wild value with a valid CRC
-            fb = WheelFeedback(d.node, angle, sign[i] * w_rad_s[i], d.feedback_status(), self.fb_counters[i].next())
-            self.send(WHEEL_FEEDBACK_IDS[d.node - 1], encode_wheel_feedback(fb))
+            send(ids[i], enc[i](angle, sign[i] * w_rad_s[i], int(d.feedback_status()), counters[i].next()))
 
     def send_status(self) -> None:
         for i, d in enumerate(self.drivers):
