@@ -21,6 +21,7 @@ which keeps the accumulator's queue of undecided cycles short.
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections import deque
 from collections.abc import Iterator, Sequence
@@ -35,6 +36,9 @@ from mwov_hil.records import CYCLE_FIELDS
 from mwov_hil.log.sink import NullSink, RunSink
 
 NF = len(CYCLE_FIELDS)
+#: a cycle row as the float64s of a row of the block (native order, as numpy keeps them): one pack_into
+#: fills the preallocated row, where numpy's row assignment converts the tuple field by field (~2x its cost)
+_ROW = struct.Struct(f"@{NF}d")
 #: cycles per block handed to the accumulator (1.7 us per cycle amortised at 200, 3.2 at 100; bench)
 BLOCK = 200
 
@@ -57,6 +61,7 @@ class Recorder:
         self.acc = RunAccumulator(bool(stack.inner.has_nn if has_nn is None else has_nn))
         self.block = max(int(block), 1)
         self._cur = np.zeros((self.block, NF))
+        self._cur_bytes = memoryview(self._cur.data).cast("B")  # (C-contiguous: row i starts at i * _ROW.size)
         self._nb = 0
         self._truth: list[tuple[float, float, float, float]] = []  # since the last block (~20 at 100 Hz)
         self._work: Iterator[None] | None = None
@@ -105,7 +110,7 @@ class Recorder:
                *qd, *st.qd_dot, *st.qd_ddot, *u, *inner.s, *inner.f_hat,
                inner.w_norm, float(inner.nn_active), lateness_s * 1e6, compute_s * 1e6,
                float(overrun), float(hold))
-        self._cur[self._nb] = row
+        _ROW.pack_into(self._cur_bytes, self._nb * _ROW.size, *row)
         self._nb += 1
         if len(self._ring):
             self._ring[self.n % len(self._ring)] = row
