@@ -283,6 +283,39 @@ def test_send_batch_is_the_frames_in_order_with_one_doorbell(bus_factory):
     assert a.stats()["sent"] == 5
 
 
+def test_a_waiting_receive_drains_the_doorbells_only_after_it_woke(bus_factory):
+    """Before its select a timed receive with nothing new in the ring leaves the doorbells to the select
+    (one syscall fewer per cycle); after the wake it drains them, and a stale doorbell (for a frame already
+    read) does not make the next wait spin. A receive with timeout 0 drains as before (fileno() users)."""
+    a, b = bus_factory(), bus_factory()
+    assert b.recv(0.0) is None  # (b reads from now on: it gets doorbells)
+    drains = [0]
+    real = b._drain_doorbells
+
+    def counting() -> None:
+        drains[0] += 1
+        real()
+
+    b._drain_doorbells = counting
+    threading.Timer(0.05, lambda: a.send(msg(0x123))).start()
+    got = b.recv(2.0)
+    assert got is not None and got.arbitration_id == 0x123
+    assert drains[0] == 1  # after the wake only (it was 2: once before the select, once after)
+    a.send(msg(0x124))
+    assert b.recv(0.0).arbitration_id == 0x124  # timeout 0: drained, then read
+    assert drains[0] == 2
+    b._sock.setblocking(False)
+    with pytest.raises(BlockingIOError):
+        b._sock.recv(64)  # no doorbell left behind
+    a.send(msg(0x125))  # read before its doorbell is drained: the doorbell goes stale
+    while b._next() is None:
+        b._fill()
+    assert b.recv(0.2) is None
+    # the stale doorbell wakes the select once and is drained; the wait goes on to its timeout (one more
+    # look): a spinning wait would drain thousands of times in 0.2 s
+    assert drains[0] == 4
+
+
 # -- bounded queues -------------------------------------------------------------------------------
 def test_a_slow_member_never_blocks_a_sender_and_learns_what_it_lost(bus_factory):
     a = bus_factory()

@@ -626,9 +626,15 @@ class LoopbackBus(BusABC):
             return msg
         return None
 
-    def _take(self) -> Message | None:
+    def _take(self, woken: bool = True) -> Message | None:
+        """The next frame, from what was copied or from the ring. `woken=False` (a look before our own select):
+        when the ring has nothing new (its sequence read without the lock, as `_fill` does) the doorbells
+        are left for the select that follows, one recv syscall fewer per receive. After a wake-up they are
+        always drained (a doorbell for frames already read would otherwise wake every select at once)."""
         msg = self._next()
         if msg is None:
+            if not woken and self._filled and _U64.unpack_from(self._mm, _SEQ_AT)[0] == self._read_seq:
+                return None
             self._drain_doorbells()  # first: a doorbell rung after this is for a frame the ring now holds
             self._fill()
             msg = self._next()
@@ -638,7 +644,8 @@ class LoopbackBus(BusABC):
         if self._is_shutdown:
             raise CanOperationError("loopback bus is shut down")
         with self._recv_lock:
-            msg = self._take()
+            # (timeout 0: drain as before; whoever selects on fileno() (python-can's Notifier) relies on it)
+            msg = self._take(woken=timeout == 0)
             if msg is not None or timeout == 0:
                 return msg, True
             end = None if timeout is None else time.monotonic() + timeout
