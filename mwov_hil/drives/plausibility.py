@@ -62,7 +62,11 @@ class Plausibility:
         """:param window_s: (earliest, latest) time the sample can have been measured, on one clock of
             the drive's choosing (real time only; None: judge by cycles alone)."""
         if self._cycle is not None:
-            e = self.elapsed(cycle, window_s)
+            if window_s is None:  # (elapsed() written out for the common case: this runs for every sample)
+                d = cycle - self._cycle
+                e = (d if d > 1 else 1) * self.dt
+            else:
+                e = self.elapsed(cycle, window_s)
             bad = (abs(angle_rad - self._angle) > self.max_speed_rad_s * e + MARGIN_RAD
                    or abs(velocity_rad_s - self._velocity) > self.max_accel_rad_s2 * e + MARGIN_RAD_S)
             if bad and self._run < self.max_run:
