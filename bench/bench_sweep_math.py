@@ -28,6 +28,7 @@ fast 1,000-run sweeps (the same runs, joined on run_id).
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import platform
@@ -177,6 +178,51 @@ def chunk_overhead(samples: int, duration: float, chunk: int, math_: str) -> dic
         return t
 
 
+FIXED_PARTS = r"""
+import json, sys, time
+from pathlib import Path
+t0, c0, T = time.perf_counter(), time.process_time(), {}
+def lap(name):
+    global t0, c0
+    t, c = time.perf_counter(), time.process_time()
+    T[name] = (t - t0, c - c0)
+    t0, c0 = t, c
+from mwov_hil.cli.main import build_parser
+build_parser(["sweep"])
+lap("imports (the sweep command)")
+from mwov_hil.sweep import Design, load_spec
+from mwov_hil.sweep.store import Store
+spec = load_spec(Path(sys.argv[1])); out = Path(sys.argv[2]); store = Store(out, spec, restart=True)
+lap("spec + store")
+from mwov_hil.sweep.worker import preload
+preload(spec, "auto", sys.argv[3])
+lap("simulator + engine load (numba cache)")
+from mwov_hil.sweep.forkpool import run_forked
+run_forked(spec, Design(spec).chunks(2), 2, "auto", lambda r: store.write_part(tuple(r["chunk"]), r["rows"]),
+           sys.argv[3])
+lap("fork 2 workers, 2 runs, Parquet parts")
+store.combine(); table = Store(out, spec).read()
+from mwov_hil.sweep.summary import summarize, write_summary
+rows = summarize(table); write_summary(rows, out)
+lap("combine + summary")
+from mwov_hil.sweep.plots import write_plots
+write_plots(table, rows, spec, out / "plots")
+lap("plots (matplotlib import + 2 figures)")
+from mwov_hil.sweep.worst import write_worst
+write_worst(table, spec, out / "worst")
+lap("worst runs")
+print(json.dumps(T))
+"""
+
+
+def fixed_parts(spec: Path, out: Path, math_: str) -> dict[str, tuple[float, float]]:
+    """The fixed cost of a command, part by part (wall, CPU of the parent), in a fresh interpreter
+    doing what `mwov-hil sweep` does; the workers' CPU is not in it (they run 2 runs of 10 ms)."""
+    r = subprocess.run([sys.executable, "-c", FIXED_PARTS, str(spec), str(out), math_], capture_output=True,
+                       text=True, check=True, cwd=spec.parent)
+    return {k: tuple(v) for k, v in json.loads(r.stdout.strip().splitlines()[-1]).items()}
+
+
 def worst_difference(exact_dir: Path, fast_dir: Path) -> tuple[float, str, int]:
     import pyarrow.parquet as pq
 
@@ -281,9 +327,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         tiny = spec_file(tmp, 2, 0.01, 1)
-        fixed = [command(tiny, tmp / f"t{i}", a.workers, "exact", None)["wall_s"] for i in range(3)]
-    print(f"  fixed cost of a command (2 runs of 10 ms: start, {a.workers} workers, Parquet, summary, plots): "
-          f"wall {statistics.median(fixed):.2f} s (median of 3)")
+        print(f"\nFixed cost of a command: 2 runs of 10 ms ({a.workers} workers, Parquet, summary, plots, worst runs), "
+              "median of 3, wall s / CPU s of the command and its workers:")
+        for name, m, tree in variants:
+            fx = [command(tiny, tmp / f"t{i}", a.workers, m, tree) for i in range(3)]
+            print(f"  {name:9s}: wall {statistics.median(r['wall_s'] for r in fx):5.2f} s, "
+                  f"CPU {statistics.median(r['cpu_s'] for r in fx):5.2f} s")
+        parts = [fixed_parts(tiny, tmp / f"p{i}", "exact") for i in range(3)]
+        print("  its parts (exact, in one fresh interpreter doing what the command does; wall s / CPU s):")
+        for k in parts[0]:
+            print(f"    {k:40s} {statistics.median(p[k][0] for p in parts):5.2f} / "
+                  f"{statistics.median(p[k][1] for p in parts):5.2f}")
     print(f"\nload after: {load()}")
 
 
