@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import functools
 import math
 import os
 import re
@@ -134,6 +135,13 @@ def _kind(annotation: Any) -> tuple[Any, bool]:
 
 def field_types(cls: type) -> dict[str, Any]:
     """Field name -> annotation of a dataclass (resolved, `from __future__ import annotations` too)."""
+    return dict(_field_types(cls))
+
+
+@functools.lru_cache(maxsize=None)
+def _field_types(cls: type) -> dict[str, Any]:
+    # resolved once per class: get_type_hints compiles every string annotation again at each call,
+    # which was most of building a scenario (a sweep builds one per run)
     hints = typing.get_type_hints(cls)
     return {f.name: hints[f.name] for f in dataclasses.fields(cls)}
 
