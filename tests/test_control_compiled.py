@@ -18,11 +18,23 @@ from mwov_hil.scenarios.robot import Limits
 pytestmark = pytest.mark.skipif(not compiled.available("nnasmc-robust"), reason="numba is not installed")
 
 
+#: overrides that make a controller's every state move in the run (nnasmc-eso learns nothing by default)
+OVERRIDES = {"nnasmc-eso": {"gamma": 20.0}}
+
+
+def test_every_controller_sim_compiles_runs_compiled_in_the_loop():
+    from mwov_hil.control.batch import BATCH_CONTROLLERS
+
+    with_kernel = {n for n, cls in BATCH_CONTROLLERS.items() if cls.kernel is not None}
+    assert with_kernel <= set(compiled.SYNC), sorted(with_kernel - set(compiled.SYNC))
+
+
 @pytest.mark.parametrize("controller", sorted(compiled.SYNC))
 def test_compiled_inner_equals_the_python_reference(controller):
     sc = dataclasses.replace(load_scenario("case2"), duration_s=3.0)
-    lim = Limits(soft_start_s=0.2)
-    ref, fast = build_stack(sc, controller, limits=lim), build_stack(sc, controller, limits=lim)
+    lim = Limits(soft_start_s=0.2, torque_limit_nm=6.0)  # (a low limit: the anti-windup paths run too)
+    over = OVERRIDES.get(controller)
+    ref, fast = build_stack(sc, controller, over, limits=lim), build_stack(sc, controller, over, limits=lim)
     assert compile_stack(fast) and isinstance(fast.inner, CompiledInner)
     assert not compile_stack(fast)  # (once)
     plant = Plant(sc.plant, sc.start_pose)
@@ -46,6 +58,7 @@ def test_compiled_inner_equals_the_python_reference(controller):
         active += a.nn_active
         plant.step(u_ref, sc.dt)
     assert ref.faults == fast.faults == 100  # the NaN went through the guard's restart on both, every cycle
+    assert ref.guard.saturated == fast.guard.saturated > 0  # the torque limit was reached (and ramping)
     np.testing.assert_array_equal(fast.pose, ref.pose)
     np.testing.assert_array_equal(fast.q_d, ref.q_d)  # (NaN since the bad sample, on both)
     if ref.inner.has_nn:

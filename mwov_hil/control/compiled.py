@@ -8,9 +8,10 @@ non-finite reset). The scalar object stays inside as the reference and for what 
 model: while `frozen` (an operator stop) the scalar object steps, with the kernel's state copied into
 it first and back out after.
 
-Only controllers whose kernel state maps one to one onto the scalar object's are wrapped (`SYNC`);
-for any other controller, without numba, or with MWOV_HIL_CONTROL=python, `compile_inner` returns
-None and the loop runs the Python reference unchanged.
+Every controller with a kernel is wrapped (`SYNC`: how its kernel state maps one to one onto the
+scalar object's, and where its kernel reads the torque limit, which the soft start changes every
+step); for any other controller (nnasmc's joint layout), without numba, or with
+MWOV_HIL_CONTROL=python, `compile_inner` returns None and the loop runs the Python reference unchanged.
 
 The call into the kernel goes through one small generated function per kernel, `cycle(buf, ...)`,
 whose arguments are one float64 buffer and its offsets: numba unboxes each array argument on every
@@ -25,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import marshal
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -32,8 +34,16 @@ import numpy as np
 
 from mwov_hil.control.base import InnerController, Vec4
 
-#: how a kernel's state row maps onto the scalar object: (to_scalar(state, inner), from_scalar(inner, state))
-Sync = tuple[Callable[[np.ndarray, Any], None], Callable[[Any, np.ndarray], None]]
+@dataclass(frozen=True)
+class Sync:
+    """How a kernel's state row maps onto the scalar object, one to one: `to(state, inner)` writes the
+    row into the scalar object, `from_(inner, state)` the scalar object into the row. `limit`: where the
+    kernel's parameter row holds the torque limit (the observers' anti-windup and dob's applied torque
+    read it), which the soft start changes every step; None for kernels that read no limit."""
+
+    to: Callable[[np.ndarray, Any], None]
+    from_: Callable[[Any, np.ndarray], None]
+    limit: int | None = None
 
 
 def _robust_to(st: np.ndarray, m: Any) -> None:
@@ -75,15 +85,91 @@ def _none(*_: Any) -> None:
     """A controller without state (SMC eq 13 integrates nothing)."""
 
 
-#: controllers run compiled in the loop: their kernel reads no torque limit (the soft start changes it
-#: every step) and its state is the scalar object's, one to one
+def _rows(st: np.ndarray, o: int, n: int) -> list[list[float]]:
+    """n rows of 4 from st[o:] (a scalar object's per-wheel lists)."""
+    return [st[o + 4 * j:o + 4 * j + 4].tolist() for j in range(n)]
+
+
+def _eso_to(st: np.ndarray, m: Any) -> None:
+    """The observer block every ESO kernel starts with: z (4 rows of 4, n_ext + 1 used), started, a_prev."""
+    m.eso.z = _rows(st, 0, m.eso.n)
+    m.eso.started = bool(st[16] == 1.0)
+    m._a = st[17:21].tolist()
+
+
+def _eso_from(m: Any, st: np.ndarray) -> None:
+    st[:16] = 0.0
+    for j, row in enumerate(m.eso.z):
+        st[4 * j:4 * j + 4] = row
+    st[16] = float(m.eso.started)
+    st[17:21] = m._a
+
+
+def _dob_to(st: np.ndarray, m: Any) -> None:
+    m.d_hat, m.x1, m.x2, yp, m.u_prev = _rows(st, 0, 5)
+    m.y_prev = yp if st[20] == 1.0 else None
+
+
+def _dob_from(m: Any, st: np.ndarray) -> None:
+    yp = m.y_prev
+    for j, row in enumerate((m.d_hat, m.x1, m.x2, [0.0] * 4 if yp is None else yp, m.u_prev)):
+        st[4 * j:4 * j + 4] = row
+    st[20] = 0.0 if yp is None else 1.0
+
+
+def _eso_nn_to(st: np.ndarray, m: Any) -> None:
+    _eso_to(st, m)
+    m._f, m.lp1, m.lp2 = _rows(st, 21, 3)
+    ns, nph = m.n_speed, m.n_phase
+    o = 33 + 4 * ns
+    m.ws = [st[33 + ns * i:33 + ns * (i + 1)].tolist() for i in range(4)]
+    m.wp = [st[o + nph * i:o + nph * (i + 1)].tolist() for i in range(4)]
+    # (the scalar `basis` is what the last step used, for figures only: no step reads it)
+
+
+def _eso_nn_from(m: Any, st: np.ndarray) -> None:
+    _eso_from(m, st)
+    for j, row in enumerate((m._f, m.lp1, m.lp2)):
+        st[21 + 4 * j:25 + 4 * j] = row
+    ns, nph = m.n_speed, m.n_phase
+    st[33:33 + 4 * ns] = [v for r in m.ws for v in r]
+    st[33 + 4 * ns:33 + 4 * (ns + nph)] = [v for r in m.wp for v in r]
+
+
+def _ripple_to(st: np.ndarray, m: Any) -> None:
+    _eso_to(st, m)
+    m.y_prev = st[21:25].tolist() if st[25] == 1.0 else None
+    m.wsum, m.c, m.hc, knot, al, m.r1, m.r2, m.c1, m.c2 = _rows(st, 26, 9)
+    m.basis = [(int(j), a) for j, a in zip(knot, al)]
+    n = m.n_knots
+    m.wq = [st[62 + n * i:62 + n * (i + 1)].tolist() for i in range(4)]
+
+
+def _ripple_from(m: Any, st: np.ndarray) -> None:
+    _eso_from(m, st)
+    yp = m.y_prev
+    st[21:25] = [0.0] * 4 if yp is None else yp
+    st[25] = 0.0 if yp is None else 1.0
+    rows = (m.wsum, m.c, m.hc, [float(j) for j, _ in m.basis], [a for _, a in m.basis], m.r1, m.r2, m.c1, m.c2)
+    for j, row in enumerate(rows):
+        st[26 + 4 * j:30 + 4 * j] = row
+    st[62:62 + 4 * m.n_knots] = [v for r in m.wq for v in r]
+
+
+#: controllers run compiled in the loop: every one whose kernel state is the scalar object's, one to one
+#: (the state layouts are the kernels' own, in control/batch/<name>.py)
 SYNC: dict[str, Sync] = {
-    "nnasmc-robust": (_robust_to, _robust_from),
-    "nnasmc": (_nnasmc_to, _nnasmc_from),  # the per-wheel layout (the joint one has no kernel: KernelUnavailable)
-    "pid": (_pid_to, _pid_from),
-    "smc": (_none, _none),
-    "smc-sat": (_none, _none),
-    "smc-tanh": (_none, _none),
+    "nnasmc-robust": Sync(_robust_to, _robust_from),
+    "nnasmc": Sync(_nnasmc_to, _nnasmc_from),  # the per-wheel layout (the joint one has no kernel: KernelUnavailable)
+    "pid": Sync(_pid_to, _pid_from),
+    "smc": Sync(_none, _none),
+    "smc-sat": Sync(_none, _none),
+    "smc-tanh": Sync(_none, _none),
+    "smc-eso": Sync(_eso_to, _eso_from, limit=5),
+    "adrc": Sync(_eso_to, _eso_from, limit=4),
+    "dob": Sync(_dob_to, _dob_from, limit=3),
+    "nnasmc-eso": Sync(_eso_nn_to, _eso_nn_from, limit=5),
+    "nnasmc-ripple": Sync(_ripple_to, _ripple_from, limit=5),
 }
 
 _SCRATCH = 64
@@ -171,7 +257,7 @@ class CompiledInner(InnerController):
         self.p, self.dt, self.m0, self.d0 = scalar.p, scalar.dt, scalar.m0, scalar.d0
         self._m0, self._m0inv, self._m0_flat = scalar._m0, scalar._m0inv, scalar._m0_flat
         self._kernel = kernel
-        self._to, self._from = sync
+        self._to, self._from, self._lim = sync.to, sync.from_, sync.limit
         P, S = kernel.pack([scalar])
         self.np_, self.ns = P.shape[1], S.shape[1]
         o = self.np_ + self.ns
@@ -204,7 +290,9 @@ class CompiledInner(InnerController):
 
     @torque_limit_nm.setter
     def torque_limit_nm(self, v: float) -> None:
-        self.scalar.torque_limit_nm = v  # (the wrapped kernels do not read it: SYNC)
+        self.scalar.torque_limit_nm = v
+        if self._lim is not None:
+            self._p[self._lim] = v  # the kernel reads it from its parameter row (Sync.limit)
 
     @property
     def frozen(self) -> bool:

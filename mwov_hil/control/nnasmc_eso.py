@@ -96,7 +96,7 @@ class ESONNASMC(PhaseLatticeSMCESO):
     def w_norm(self) -> float:
         return math.sqrt(sum(v * v for row in self.ws + self.wp for v in row))
 
-    def update(self, q: Vec4, qdot: Vec4, q_d: Vec4, qd_dot: Vec4, qd_ddot: Vec4) -> list[float]:
+    def step_finite(self, q: Vec4, qdot: Vec4, q_d: Vec4, qd_dot: Vec4, qd_ddot: Vec4) -> list[float]:
         A, F = self._a, self._f
         # the observer's model includes the network: its known input is a + f^
         eso = self.eso

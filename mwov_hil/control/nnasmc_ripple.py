@@ -164,7 +164,7 @@ class RippleNNASMC(PhaseLatticeSMCESO):
             out.append((1.0 - al) * w[j] + al * w[(j + 1) % n] - m)
         return out
 
-    def update(self, q: Vec4, qdot: Vec4, q_d: Vec4, qd_dot: Vec4, qd_ddot: Vec4) -> list[float]:
+    def step_finite(self, q: Vec4, qdot: Vec4, q_d: Vec4, qd_dot: Vec4, qd_ddot: Vec4) -> list[float]:
         A = self._a
         eso = self.eso
         frozen = self.frozen

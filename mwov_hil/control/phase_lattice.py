@@ -29,6 +29,20 @@ class PhaseLatticeSMCESO(SMCESO):
     def _init_network(self) -> None:
         raise NotImplementedError
 
+    def step_finite(self, q: Vec4, qdot: Vec4, q_d: Vec4, qd_dot: Vec4, qd_ddot: Vec4) -> list[float]:
+        """`update` for finite angles and speeds."""
+        raise NotImplementedError
+
+    def update(self, q: Vec4, qdot: Vec4, q_d: Vec4, qd_dot: Vec4, qd_ddot: Vec4) -> list[float]:
+        try:
+            return self.step_finite(q, qdot, q_d, qd_dot, qd_ddot)
+        except (ValueError, OverflowError):
+            # a non-finite angle or speed has no knot on the lattice (math.floor and int raise): the
+            # command is non-finite, so the torque guard zeroes it and restarts the controller
+            # (control/stack.py), as for every other controller's NaN. (The state it left half-stepped
+            # is reset by that restart.)
+            return [math.nan] * 4
+
     def reset(self) -> None:
         super().reset()
         self._init_network()

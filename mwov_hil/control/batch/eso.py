@@ -7,6 +7,7 @@ extended states (the controllers' group_key).
 
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -154,6 +155,19 @@ def applied_accel_k(m0inv: np.ndarray, a: np.ndarray, u: np.ndarray, limit: floa
     for i in range(4):
         o = 4 * i
         out[i] = a[i] + (0.0 + m0inv[o] * du0 + m0inv[o + 1] * du1 + m0inv[o + 2] * du2 + m0inv[o + 3] * du3)
+
+
+@jit
+def nonfinite_out(q: np.ndarray, qdot: np.ndarray, u: np.ndarray) -> bool:
+    """The lattice controllers' answer to a non-finite angle or speed (control/phase_lattice.py): a
+    non-finite command, so that the guard restarts the controller. True when it was written (the
+    kernel then returns at once: a knot index of a NaN would read outside the weights)."""
+    for i in range(4):
+        if not (math.isfinite(q[i]) and math.isfinite(qdot[i])):
+            for j in range(4):
+                u[j] = math.nan
+            return True
+    return False
 
 
 def eso_params(e: WheelESO) -> list[float]:

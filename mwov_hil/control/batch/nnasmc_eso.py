@@ -15,6 +15,7 @@ from mwov_hil.control.batch.eso import (
     applied_accel_k,
     eso_params,
     eso_step,
+    nonfinite_out,
 )
 from mwov_hil.control.batch.jit import Kernel, jit, rows, zero_state
 from mwov_hil.control.batch.jit import matvec4 as matvec4_k
@@ -114,6 +115,8 @@ def _pack(members: Sequence[InnerController]) -> tuple[Arr, Arr]:
 @jit
 def _step(p: Arr, st: Arr, q: Arr, qdot: Arr, q_d: Arr, qd_dot: Arr, qd_ddot: Arr, u: Arr, sf: Arr,
           tmp: Arr) -> bool:
+    if nonfinite_out(q, qdot, u):
+        return True
     k1, k2, lam, inv_phi, hp, lim, use_hat, d0 = p[0], p[1], p[2], p[3], p[4], p[5], p[6] == 1.0, p[7]
     gamma, dt, wmax, inv_s, half, ph_scale, al = p[8], p[9], p[10], p[11], p[12], p[13], p[14]
     nsp, nph = int(p[15]), int(p[16])

@@ -13,7 +13,7 @@ import numpy as np
 
 from mwov_hil.control.base import InnerController
 from mwov_hil.control.batch.base import Arr, matvec4, register
-from mwov_hil.control.batch.eso import applied_accel, applied_accel_k, eso_params, eso_step
+from mwov_hil.control.batch.eso import applied_accel, applied_accel_k, eso_params, eso_step, nonfinite_out
 from mwov_hil.control.batch.jit import Kernel, jit, rows, zero_state
 from mwov_hil.control.batch.jit import matvec4 as matvec4_k
 from mwov_hil.control.batch.pymath import py_clamp, py_tanh
@@ -140,6 +140,8 @@ def _pack(members: Sequence[InnerController]) -> tuple[Arr, Arr]:
 @jit
 def _step(p: Arr, st: Arr, q: Arr, qdot: Arr, q_d: Arr, qd_dot: Arr, qd_ddot: Arr, u: Arr, sf: Arr,
           tmp: Arr) -> bool:
+    if nonfinite_out(q, qdot, u):
+        return True
     k1, k2, lam, inv_phi, hp, lim, use_hat, d0 = p[0], p[1], p[2], p[3], p[4], p[5], p[6] == 1.0, p[7]
     gamma, gamma_c, dt, wmax, cmax, vmin, sc, ha, inv_vc = p[8], p[9], p[10], p[11], p[12], p[13], p[14], p[15], p[16]
     n = int(p[17])
