@@ -29,14 +29,22 @@ def test_every_controller_sim_compiles_runs_compiled_in_the_loop():
     assert with_kernel <= set(compiled.SYNC), sorted(with_kernel - set(compiled.SYNC))
 
 
-@pytest.mark.parametrize("controller", sorted(compiled.SYNC))
-def test_compiled_inner_equals_the_python_reference(controller):
+def _side_by_side(controller, sync=None):
+    """Two stacks of one scenario, one compiled (with `sync` instead of the controller's own, if given),
+    stepped on the same measurements of a real plant through the soft start at a low torque limit, an
+    operator freeze and its resume, and a NaN speed. Returns (ref, fast, the first cycle where anything
+    differs or None, cycles with the network active)."""
     sc = dataclasses.replace(load_scenario("case2"), duration_s=3.0)
     lim = Limits(soft_start_s=0.2, torque_limit_nm=6.0)  # (a low limit: the anti-windup paths run too)
     over = OVERRIDES.get(controller)
     ref, fast = build_stack(sc, controller, over, limits=lim), build_stack(sc, controller, over, limits=lim)
-    assert compile_stack(fast) and isinstance(fast.inner, CompiledInner)
-    assert not compile_stack(fast)  # (once)
+    if sync is None:
+        assert compile_stack(fast) and isinstance(fast.inner, CompiledInner)
+        assert not compile_stack(fast)  # (once)
+    else:
+        c = CompiledInner(fast.inner, compiled._kernel_for(controller), sync)
+        c.torque_limit_nm = fast.inner.torque_limit_nm
+        fast.inner = c
     plant = Plant(sc.plant, sc.start_pose)
     frozen_at, resumed_at, bad_at = 1000, 1300, 2900  # (a NaN speed poisons q_d: every later cycle faults)
     active = 0
@@ -53,10 +61,17 @@ def test_compiled_inner_equals_the_python_reference(controller):
         t = k * sc.dt
         u_ref, u_fast = ref.step(t, q, w), fast.step(t, q, w)
         a, b = ref.inner, fast.inner
-        assert u_fast == u_ref, k
-        assert (b.s, b.f_hat, b.w_norm, b.nn_active) == (a.s, a.f_hat, a.w_norm, a.nn_active), k
+        if u_fast != u_ref or (b.s, b.f_hat, b.w_norm, b.nn_active) != (a.s, a.f_hat, a.w_norm, a.nn_active):
+            return ref, fast, k, active
         active += a.nn_active
         plant.step(u_ref, sc.dt)
+    return ref, fast, None, active
+
+
+@pytest.mark.parametrize("controller", sorted(compiled.SYNC))
+def test_compiled_inner_equals_the_python_reference(controller):
+    ref, fast, differs_at, active = _side_by_side(controller)
+    assert differs_at is None
     assert ref.faults == fast.faults == 100  # the NaN went through the guard's restart on both, every cycle
     assert ref.guard.saturated == fast.guard.saturated > 0  # the torque limit was reached (and ramping)
     np.testing.assert_array_equal(fast.pose, ref.pose)
@@ -64,3 +79,26 @@ def test_compiled_inner_equals_the_python_reference(controller):
     if ref.inner.has_nn:
         # the network was really exercised (the paper's nnasmc: 43 cycles of 3000, docs/paper-notes.md)
         assert active > 20
+
+
+def _drop_wq_to(st, m):
+    compiled._ripple_to(st, m)
+    m.wq = [[0.0] * m.n_knots for _ in range(4)]
+
+
+def _stale_u_prev_from(m, st):
+    u_prev = st[16:20].copy()
+    compiled._dob_from(m, st)
+    st[16:20] = u_prev
+
+
+@pytest.mark.parametrize("controller, sync", [
+    ("nnasmc-ripple", compiled.Sync(_drop_wq_to, compiled._ripple_from, 5)),  # the weights lost on a freeze
+    ("nnasmc-ripple", compiled.Sync(compiled._ripple_to, compiled._ripple_from, None)),  # the limit never updated
+    ("dob", compiled.Sync(compiled._dob_to, _stale_u_prev_from, 3)),  # the applied torque not taken back
+    ("smc-eso", compiled.Sync(compiled._eso_to, compiled._eso_from, 4)),  # the limit written to the wrong slot
+], ids=["ripple-weights", "ripple-limit", "dob-resume", "smc-eso-limit-slot"])
+def test_a_wrong_state_sync_is_caught(controller, sync):
+    """The side-by-side run above finds a sync that loses or misplaces a state (so it can fail)."""
+    _, _, differs_at, _ = _side_by_side(controller, sync)
+    assert differs_at is not None
