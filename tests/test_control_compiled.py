@@ -29,18 +29,25 @@ def test_every_controller_sim_compiles_runs_compiled_in_the_loop():
     assert with_kernel <= set(compiled.SYNC), sorted(with_kernel - set(compiled.SYNC))
 
 
-def _side_by_side(controller, sync=None):
-    """Two stacks of one scenario, one compiled (with `sync` instead of the controller's own, if given),
-    stepped on the same measurements of a real plant through the soft start at a low torque limit, an
-    operator freeze and its resume, and a NaN speed. Returns (ref, fast, the first cycle where anything
-    differs or None, cycles with the network active)."""
+def _stack_state(st):
+    """What the recorder and the node read of a stack after its step."""
+    return (st.pose, st.ref, st.q_d, st.qd_dot, st.qd_ddot, st.u, st.outer.error, st.outer.integ, st.faults,
+            st.guard.saturated, st.guard.nonfinite, st.guard.limit, st.odom.x, st.odom.y, st.odom.phi)
+
+
+def _side_by_side(controller, sync=None, whole=True):
+    """Two stacks of one scenario, one compiled (whole: the whole step, else its inner controller; with
+    `sync` instead of the controller's own, if given), stepped on the same measurements of a real plant
+    through the soft start at a low torque limit, an operator freeze and its resume, and a NaN speed.
+    Returns (ref, fast, the first cycle where anything differs or None, cycles with the network active)."""
     sc = dataclasses.replace(load_scenario("case2"), duration_s=3.0)
     lim = Limits(soft_start_s=0.2, torque_limit_nm=6.0)  # (a low limit: the anti-windup paths run too)
     over = OVERRIDES.get(controller)
     ref, fast = build_stack(sc, controller, over, limits=lim), build_stack(sc, controller, over, limits=lim)
     if sync is None:
-        assert compile_stack(fast) and isinstance(fast.inner, CompiledInner)
-        assert not compile_stack(fast)  # (once)
+        assert compile_stack(fast, whole) and isinstance(fast.inner, CompiledInner)
+        assert (fast.compiled is not None) == whole
+        assert not compile_stack(fast, whole)  # (once)
     else:
         c = CompiledInner(fast.inner, compiled._kernel_for(controller), sync)
         c.torque_limit_nm = fast.inner.torque_limit_nm
@@ -63,14 +70,19 @@ def _side_by_side(controller, sync=None):
         a, b = ref.inner, fast.inner
         if u_fast != u_ref or (b.s, b.f_hat, b.w_norm, b.nn_active) != (a.s, a.f_hat, a.w_norm, a.nn_active):
             return ref, fast, k, active
+        if fast.compiled is not None:
+            fast.compiled.pull()  # (the odometry's and outer PID's state live in the buffer)
+        if repr(_stack_state(fast)) != repr(_stack_state(ref)):  # (repr: NaN == NaN)
+            return ref, fast, k, active
         active += a.nn_active
         plant.step(u_ref, sc.dt)
     return ref, fast, None, active
 
 
+@pytest.mark.parametrize("whole", [True, False], ids=["stack", "inner"])
 @pytest.mark.parametrize("controller", sorted(compiled.SYNC))
-def test_compiled_inner_equals_the_python_reference(controller):
-    ref, fast, differs_at, active = _side_by_side(controller)
+def test_compiled_control_equals_the_python_reference(controller, whole):
+    ref, fast, differs_at, active = _side_by_side(controller, whole=whole)
     assert differs_at is None
     assert ref.faults == fast.faults == 100  # the NaN went through the guard's restart on both, every cycle
     assert ref.guard.saturated == fast.guard.saturated > 0  # the torque limit was reached (and ramping)
@@ -101,4 +113,25 @@ def _stale_u_prev_from(m, st):
 def test_a_wrong_state_sync_is_caught(controller, sync):
     """The side-by-side run above finds a sync that loses or misplaces a state (so it can fail)."""
     _, _, differs_at, _ = _side_by_side(controller, sync)
+    assert differs_at is not None
+
+
+@pytest.mark.parametrize("part", ["odometry", "outer-integrator"])
+def test_a_wrong_stack_sync_is_caught(monkeypatch, part):
+    """The same for the compiled stack's own state, copied out for a frozen step and back in after it."""
+    from mwov_hil.control.compiled_stack import CompiledStack
+
+    pull = CompiledStack.pull
+
+    def wrong_pull(self):
+        odom, outer = self.stack.odom, self.stack.outer
+        kept = (odom.x, odom.y, odom.phi, odom._q_prev), list(outer.integ)
+        pull(self)
+        if part == "odometry":
+            odom.x, odom.y, odom.phi, odom._q_prev = kept[0]
+        else:
+            outer.integ = kept[1]
+
+    monkeypatch.setattr(CompiledStack, "pull", wrong_pull)
+    _, _, differs_at, _ = _side_by_side("nnasmc-ripple")
     assert differs_at is not None

@@ -22,6 +22,7 @@ Two things for a robot's first motion, both pure arithmetic on the stack's own s
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from mwov_hil.control.base import InnerController
 from mwov_hil.control.guard import TorqueGuard
@@ -64,6 +65,8 @@ class ControlStack:
         self.odom = Odometry(nominal, self.pose0)
         self._r4 = nominal.wheel_radius_m / 4.0
         self._r4k = self._r4 / nominal.lw_m
+        #: the compiled step (control/compiled_stack.py, set by control.compiled.compile_stack), or None
+        self.compiled: Any = None
         self.reset()
 
     def reset(self, pose0: tuple[float, float, float] | None = None) -> None:
@@ -83,6 +86,8 @@ class ControlStack:
         self.restart_soft_start()
         self._lag = 0.0  # trajectory time behind the caller's time, from finished resume ramps
         self._ramp: tuple[float, float, float] | None = None  # (t0, tau0, T) of the resume ramp in progress
+        if self.compiled is not None:
+            self.compiled.push()
 
     def _tau(self, t: float) -> tuple[float, float, float]:
         """(trajectory time, alpha, alpha') at the caller's time t (retime_from)."""
@@ -150,6 +155,12 @@ class ControlStack:
 
     def step(self, t: float, q, qdot) -> list[float]:
         """One control period: measured wheel angles q (rad) and speeds q' (rad/s) -> torques (N*m)."""
+        if self.compiled is not None:
+            return self.compiled.step(t, q, qdot)
+        return self.step_python(t, q, qdot)
+
+    def step_python(self, t: float, q, qdot) -> list[float]:
+        """`step` in Python: the reference of the compiled step (and what it runs while frozen)."""
         pose = self.odom.update(q)
         self.pose = pose
         w1, w2, w3, w4 = qdot[0], qdot[1], qdot[2], qdot[3]
