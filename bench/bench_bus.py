@@ -17,7 +17,8 @@ The 10-minute real-time soak is bench/soak.py (`--modes realtime`), with the sta
 
 Run: python bench/bench_bus.py [--rounds 2] [--seconds 15] [--latency-n 3000] [--parts 1,2,3]
          [--baseline-python OTHER_CHECKOUT/.venv/bin/python]   (part 2: "before", that checkout's default)
-         [--buses loopback]   (part 2: only these buses)
+         [--buses loopback]   (parts 1 and 2: only these buses)
+         [--controllers nnasmc-robust,nnasmc-ripple]   (part 2: these controllers, each bus and the baseline)
 """
 
 from __future__ import annotations
@@ -148,9 +149,10 @@ class _Target:
             c.stop()
 
 
-def latency(n: int, rounds: int) -> dict[str, np.ndarray]:
-    targets = {k: _Target(k) for k in BUSES}
-    res: dict[str, list[np.ndarray]] = {k: [] for k in BUSES}
+def latency(n: int, rounds: int, buses: tuple[str, ...] = BUSES) -> dict[str, np.ndarray]:
+    buses = tuple(b for b in BUSES if b in buses)
+    targets = {k: _Target(k) for k in buses}
+    res: dict[str, list[np.ndarray]] = {k: [] for k in buses}
     try:
         with GcPause():
             for _ in range(rounds):
@@ -166,7 +168,7 @@ def latency(n: int, rounds: int) -> dict[str, np.ndarray]:
             "hub": "socketcand hub (hub + emulator processes, 127.0.0.1)",
             "virtual": "python-can virtual (emulator thread, same process)"}
     out = {}
-    for k in BUSES:
+    for k in buses:
         r = np.concatenate(res[k])
         out[k] = r
         print(f"{desc[k]:58s} {pct(r, 50):8.0f} {pct(r, 99):8.0f} {r.max():9.0f}")
@@ -197,12 +199,12 @@ def _role(pid: int) -> str:
 
 
 def run_tree(kind: str, seconds: float, log_dir: str, extra: list[str] | None = None,
-             baseline_py: str | None = None) -> dict:
+             baseline_py: str | None = None, controller: str = "nnasmc-robust") -> dict:
     """One real `mwov-hil run` on `kind`; per-process CPU (cores) in steady state and the summary.
     kind "baseline": the embedded default of another checkout (`baseline_py`: its venv's python)."""
     hub = None
     argv = [baseline_py if kind == "baseline" and baseline_py else PY, "-m", "mwov_hil", "run", "--scenario", "case2",
-            "--controller", "nnasmc-robust", "--duration", str(seconds),
+            "--controller", controller, "--duration", str(seconds),
             "--json", "-q", "--log-dir", log_dir, *RT, *(extra or [])]
     if kind == "hub":
         hub, port = start_hub()
@@ -263,23 +265,25 @@ def run_tree(kind: str, seconds: float, log_dir: str, extra: list[str] | None = 
 
 
 def trees(seconds: float, rounds: int, baseline_py: str | None = None,
-          buses: tuple[str, ...] = BUSES) -> dict[str, list[dict]]:
+          buses: tuple[str, ...] = BUSES, controllers: tuple[str, ...] = ("nnasmc-robust",)) -> dict[str, list[dict]]:
+    """Every (bus, controller) in rotation, the baseline checkout's right after each of ours (O N O N)."""
     kinds = buses + (("baseline",) if baseline_py else ())
-    res: dict[str, list[dict]] = {k: [] for k in kinds}
+    rows = [(c, k) for c in controllers for k in kinds]
+    res: dict[tuple[str, str], list[dict]] = {r: [] for r in rows}
     with tempfile.TemporaryDirectory(prefix="bench-bus-") as d:
         for _ in range(rounds):
-            for k in kinds:
-                res[k].append(run_tree(k, seconds, d, baseline_py=baseline_py))
+            for c, k in rows:
+                res[(c, k)].append(run_tree(k, seconds, d, baseline_py=baseline_py, controller=c))
     roles = ["controller", "plant emulator", "log writer", "stall monitor", "hub"]
     print(
-        f"\n2. `mwov-hil run` at 1 kHz, {seconds:g} s x {rounds} per bus in rotation (case 2, robust "
-        "NNASMC, MCAP log on): "
-        "CPU of each process in steady state (cores), the controller's cycle compute"
+        f"\n2. `mwov-hil run` at 1 kHz, {seconds:g} s x {rounds} per bus and controller in rotation (case 2, "
+        "MCAP log on): CPU of each process in steady state (cores, mean), the controller's cycle compute (median "
+        "of the runs' p50 and p99)"
     )
-    print(f"{'bus':10s} " + " ".join(f"{r:>14s}" for r in roles) + f" {'tree':>7s} {'compute p50':>12s} {'p99':>7s} "
-          f"{'overruns':>9s} {'holds':>6s} {'ended':>7s}")
-    for k in kinds:
-        rs = res[k]
+    print(f"{'bus':10s} {'controller':14s} " + " ".join(f"{r:>14s}" for r in roles)
+          + f" {'tree':>7s} {'compute p50':>12s} {'p99':>7s} {'overruns':>9s} {'holds':>6s} {'ended':>7s}")
+    for c, k in rows:
+        rs = res[(c, k)]
         cpu = {r: float(np.mean([x["cpu"].get(r, 0.0) for x in rs])) for r in roles}
         tree = sum(cpu.values())
         c50 = np.median([x["summary"]["timing"]["compute_p50_us"] for x in rs])
@@ -287,8 +291,8 @@ def trees(seconds: float, rounds: int, baseline_py: str | None = None,
         ov = sum(x["summary"]["timing"]["overruns"] for x in rs)
         holds = sum(x["summary"]["counters"]["hold_events"] for x in rs)
         ended = ",".join(sorted({x["summary"]["stopped_by"] for x in rs}))
-        print(f"{k:10s} " + " ".join(f"{cpu[r]:14.3f}" for r in roles) + f" {tree:7.3f} {c50:12.1f} {c99:7.1f} "
-              f"{ov:9d} {holds:6d} {ended:>7s}")
+        print(f"{k:10s} {c:14s} " + " ".join(f"{cpu[r]:14.3f}" for r in roles)
+              + f" {tree:7.3f} {c50:12.1f} {c99:7.1f} {ov:9d} {holds:6d} {ended:>7s}")
     print(
         "   targets (loopback): tree <= 0.35 cores, compute p50 <= 70 us (virtual: the emulator is a "
         "thread of the controller)"
@@ -374,7 +378,11 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=15.0, help="length of each real run in part 2 (default 15)")
     ap.add_argument("--latency-n", type=int, default=3000, help="round trips per bus in part 1 (default 3000)")
     ap.add_argument("--parts", default="1,2,3", help="which parts to run (default 1,2,3)")
-    ap.add_argument("--buses", default=",".join(BUSES), help=f"part 2: the buses to run (default {','.join(BUSES)})")
+    ap.add_argument("--buses", default=",".join(BUSES),
+                    help=f"parts 1 and 2: the buses to run (default {','.join(BUSES)})")
+    ap.add_argument("--controllers", default="nnasmc-robust",
+                    help="part 2: the controllers to run, comma-separated (default nnasmc-robust; the README's job "
+                         "runs nnasmc-ripple)")
     ap.add_argument("--rt", type=int, default=None, metavar="PRIO",
                     help="run every process under test at SCHED_FIFO PRIO (controller, emulator, hub, this process "
                          "for part 1): on a machine loaded by others this measures our own cost, as a quiet machine "
@@ -407,12 +415,13 @@ def main() -> None:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.rt))
             except (PermissionError, OSError) as e:
                 print(f"   (this process: SCHED_FIFO refused: {e})")
-        latency(a.latency_n, a.rounds)
+        latency(a.latency_n, a.rounds, tuple(b for b in a.buses.split(",") if b))
         if a.rt is not None:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         print(f"   uptime: {uptime()}")
     if "2" in parts:
-        trees(a.seconds, a.rounds, a.baseline_python, tuple(b for b in a.buses.split(",") if b))
+        trees(a.seconds, a.rounds, a.baseline_python, tuple(b for b in a.buses.split(",") if b),
+              tuple(c for c in a.controllers.split(",") if c))
         print(f"   uptime: {uptime()}")
     if "3" in parts:
         under_load()
