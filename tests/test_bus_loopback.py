@@ -21,8 +21,10 @@ from pathlib import Path
 
 import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from mwov_hil.bus.loopback import CAN_MTU, CANFD_MTU, HEADER, LoopbackBus, pack_frame, unpack_frame
+from mwov_hil.bus.loopback import CAN_MTU, CANFD_MTU, HEADER, LoopbackBus, pack_classic, pack_frame, unpack_frame
 
 PY = sys.executable
 
@@ -314,6 +316,34 @@ def test_a_waiting_receive_drains_the_doorbells_only_after_it_woke(bus_factory):
     # the stale doorbell wakes the select once and is drained; the wait goes on to its timeout (one more
     # look): a spinning wait would drain thousands of times in 0.2 s
     assert drains[0] == 4
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(-5, 0x900), st.binary(max_size=12))
+def test_pack_classic_is_pack_frame_of_the_classic_message(can_id: int, data: bytes) -> None:
+    try:
+        want: bytes | str = pack_frame(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), False)
+    except can.CanOperationError as e:
+        want = str(e)
+    try:
+        got: bytes | str = pack_classic(can_id, data)
+    except can.CanOperationError as e:
+        got = str(e)
+    assert got == want
+
+
+def test_send_classic_batch_is_send_batch_without_the_messages(bus_factory):
+    a, b = bus_factory(), bus_factory(backlog=100)
+    assert b.recv_batch(0.0) == []
+    frames = [(0x201 + i, bytes([i] * 7)) for i in range(4)] + [(0x701, bytes(8)), (0x10, b"")]
+    a.send_classic_batch(frames)
+    a.send_batch([msg(i, d) for i, d in frames])
+    got = b.recv_batch(0.5)
+    assert [(m.arbitration_id, bytes(m.data), m.dlc, m.is_extended_id) for m in got] == 2 * [
+        (i, d, len(d), False) for i, d in frames]
+    with pytest.raises(can.CanOperationError):  # one frame SocketCAN would refuse: none is sent
+        a.send_classic_batch([(0x300, b"\x01"), (0x800, b"")])
+    assert b.recv_batch(0.05) == [] and a.stats()["sent"] == 12
 
 
 # -- bounded queues -------------------------------------------------------------------------------

@@ -151,6 +151,17 @@ def check_channel(channel: str | None, base_dir: str | os.PathLike[str] | None =
     return base / ch
 
 
+def pack_classic(can_id: int, data: bytes) -> bytes:
+    """`pack_frame` of a classic 11-bit data frame (can.Message(arbitration_id=can_id, data=data,
+    is_extended_id=False)), without building the Message: the same bytes, the same refusals."""
+    if not 0 <= can_id <= CAN_SFF_MASK:
+        raise CanOperationError(f"11-bit CAN ID out of range: 0x{can_id:X} (is_extended_id=False)")
+    n = len(data)
+    if n > 8:
+        raise CanOperationError(f"classic CAN frame with {n} data bytes (max 8)", errno.EINVAL)
+    return HEADER.pack(can_id, n, 0, 0, 0) + bytes(data).ljust(8, b"\0")
+
+
 def pack_frame(msg: Message, fd_allowed: bool) -> bytes:
     """`struct can_frame` / `struct canfd_frame` bytes for `msg` (CanOperationError if SocketCAN would refuse it)."""
     data = bytes(msg.data)
@@ -477,7 +488,17 @@ class LoopbackBus(BusABC):
         Every frame is checked first: one SocketCAN would refuse raises CanOperationError and none is sent."""
         if self._is_shutdown:
             raise CanOperationError("loopback bus is shut down")
-        frames = [pack_frame(m, self.fd) for m in msgs]
+        self._send_packed([pack_frame(m, self.fd) for m in msgs])
+
+    def send_classic_batch(self, frames: Sequence[tuple[int, bytes]]) -> None:
+        """`send_batch` of classic 11-bit data frames given as (CAN ID, data): no Message built for them (the
+        plant emulator's feedback and heartbeats, every period). The same checks first: one bad frame
+        raises CanOperationError and none is sent."""
+        if self._is_shutdown:
+            raise CanOperationError("loopback bus is shut down")
+        self._send_packed([pack_classic(i, d) for i, d in frames])
+
+    def _send_packed(self, frames: list[bytes]) -> None:
         if not frames:
             return
         mm, wfd = self._mm, self._wfd
@@ -579,9 +600,11 @@ class LoopbackBus(BusABC):
             if self._pending_at:
                 del out[:self._pending_at]
                 self._pending_at = 0
+            own = None if self.receive_own_messages else self._token
             for k in range(r, r + n):
                 _s, ts, token, ln, frame = unpack(mm, _SLOTS_AT + (k % RING_SLOTS) * size)
-                out.append((ts, token, frame[:ln]))
+                if token != own:  # (our own frames are not copied, as _next would skip them: a sender reads its
+                    out.append((ts, token, frame[:ln]))  # every frame back, the emulator 4-8 a period)
             r += n
             self._read_seq = r
             struct.pack_into("<Q", mm, _MEMBERS_AT + self._row * _MEMBER.size + 8, r)
