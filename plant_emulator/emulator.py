@@ -108,9 +108,11 @@ class PlantEmulator:
         kw = cls.emulator_options(self.cfg)
         # the wheel map the robot really has (a swapped plug, a motor mounted the other way)
         drives = wired(self.cfg.drives, setup.parsed(cls.SETTINGS, cls.name))
-        self._outbox: list[can.Message] | None = None  # see _hold / _flush
+        # see _hold / _flush: Messages, or (id, data) for classic 11-bit frames on a bus with send_classic_batch
+        self._outbox: list[can.Message | tuple[int, bytes]] | None = None
         self._outbox_depth = 0
         self._send_batch: Callable[[list[can.Message]], None] | None = getattr(bus, "send_batch", None)
+        self._send_classic: Callable[[list[tuple[int, bytes]]], None] | None = getattr(bus, "send_classic_batch", None)
         self.devices: DeviceSet = cls(drives, self.dt, limits, self._send, self.on_event, **kw)
         truth = self.cfg.truth_id
         if truth is not None and truth in self.devices.ids():
@@ -202,6 +204,9 @@ class PlantEmulator:
 
     def _put(self, can_id: int, data: bytes, sideband: bool = False) -> None:
         fd, brs = (False, False) if sideband else self.devices.frame_flags(can_id)
+        if self._outbox is not None and self._send_classic is not None and not fd and can_id <= 0x7FF:
+            self._outbox.append((can_id, data))  # (the same frame: _flush sends it without a Message)
+            return
         msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=can_id > 0x7FF, is_fd=fd,
                           bitrate_switch=brs)
         if self._outbox is not None:
@@ -229,16 +234,25 @@ class PlantEmulator:
         self._outbox_depth -= 1
         if self._outbox_depth > 0 or self._outbox is None:
             return
-        msgs, self._outbox = self._outbox, None
-        if len(msgs) > 1 and self._send_batch is not None:
+        held, self._outbox = self._outbox, None
+        if self._send_classic is not None and all(type(m) is tuple for m in held):
             try:
-                self._send_batch(msgs)
-                self.frames_sent += len(msgs)
+                self._send_classic(held)  # type: ignore[arg-type]
+                self.frames_sent += len(held)
                 return
             except (can.CanError, OSError):
                 pass  # (nothing was sent: one by one below counts what fails, as before)
+        msgs = [can.Message(arbitration_id=m[0], data=m[1], is_extended_id=False) if type(m) is tuple else m
+                for m in held]
+        if len(msgs) > 1 and self._send_batch is not None:
+            try:
+                self._send_batch(msgs)  # type: ignore[arg-type]
+                self.frames_sent += len(msgs)
+                return
+            except (can.CanError, OSError):
+                pass
         for m in msgs:
-            self._send_msg(m)
+            self._send_msg(m)  # type: ignore[arg-type]
 
     def send_truth(self) -> None:
         if self.cfg.truth_id is None:

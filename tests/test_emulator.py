@@ -194,6 +194,13 @@ def test_a_periods_feedback_goes_out_in_one_batch_on_the_loopback_bus():
         dec = FrameDecoder(set(WHEEL_FEEDBACK_IDS) | set(DRIVER_STATUS_IDS))
         assert all(dec.decode(m.arbitration_id, bytes(m.data)) is not None for m in got)
         assert emu.frames_sent == 8 and emu.send_errors == 0
+        # the period's frames go out without a can.Message each (send_classic_batch), the same frames
+        sent: list = []
+        real = eb.send_classic_batch
+        emu._send_classic = lambda frames: (sent.append(list(frames)), real(frames))
+        emu.send_feedback()
+        assert [[i for i, _ in b] for b in sent] == [list(WHEEL_FEEDBACK_IDS)]
+        assert [(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.5)] == sent[0]
     finally:
         eb.shutdown()
         hb.shutdown()
