@@ -21,8 +21,10 @@ from pathlib import Path
 
 import can
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from mwov_hil.bus.loopback import CAN_MTU, CANFD_MTU, HEADER, LoopbackBus, pack_frame, unpack_frame
+from mwov_hil.bus.loopback import CAN_MTU, CANFD_MTU, HEADER, LoopbackBus, pack_classic, pack_frame, unpack_frame
 
 PY = sys.executable
 
@@ -281,6 +283,67 @@ def test_send_batch_is_the_frames_in_order_with_one_doorbell(bus_factory):
     a.send(msg(0x302))
     assert [m.arbitration_id for m in drain(b, 0.5)] == [0x302]
     assert a.stats()["sent"] == 5
+
+
+def test_a_waiting_receive_drains_the_doorbells_only_after_it_woke(bus_factory):
+    """Before its select a timed receive with nothing new in the ring leaves the doorbells to the select
+    (one syscall fewer per cycle); after the wake it drains them, and a stale doorbell (for a frame already
+    read) does not make the next wait spin. A receive with timeout 0 drains as before (fileno() users)."""
+    a, b = bus_factory(), bus_factory()
+    assert b.recv(0.0) is None  # (b reads from now on: it gets doorbells)
+    drains = [0]
+    real = b._drain_doorbells
+
+    def counting() -> None:
+        drains[0] += 1
+        real()
+
+    b._drain_doorbells = counting
+    threading.Timer(0.05, lambda: a.send(msg(0x123))).start()
+    got = b.recv(2.0)
+    assert got is not None and got.arbitration_id == 0x123
+    assert drains[0] == 1  # after the wake only (it was 2: once before the select, once after)
+    a.send(msg(0x124))
+    assert b.recv(0.0).arbitration_id == 0x124  # timeout 0: drained, then read
+    assert drains[0] == 2
+    b._sock.setblocking(False)
+    with pytest.raises(BlockingIOError):
+        b._sock.recv(64)  # no doorbell left behind
+    a.send(msg(0x125))  # read before its doorbell is drained: the doorbell goes stale
+    while b._next() is None:
+        b._fill()
+    assert b.recv(0.2) is None
+    # the stale doorbell wakes the select once and is drained; the wait goes on to its timeout (one more
+    # look): a spinning wait would drain thousands of times in 0.2 s
+    assert drains[0] == 4
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(-5, 0x900), st.binary(max_size=12))
+def test_pack_classic_is_pack_frame_of_the_classic_message(can_id: int, data: bytes) -> None:
+    try:
+        want: bytes | str = pack_frame(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), False)
+    except can.CanOperationError as e:
+        want = str(e)
+    try:
+        got: bytes | str = pack_classic(can_id, data)
+    except can.CanOperationError as e:
+        got = str(e)
+    assert got == want
+
+
+def test_send_classic_batch_is_send_batch_without_the_messages(bus_factory):
+    a, b = bus_factory(), bus_factory(backlog=100)
+    assert b.recv_batch(0.0) == []
+    frames = [(0x201 + i, bytes([i] * 7)) for i in range(4)] + [(0x701, bytes(8)), (0x10, b"")]
+    a.send_classic_batch(frames)
+    a.send_batch([msg(i, d) for i, d in frames])
+    got = b.recv_batch(0.5)
+    assert [(m.arbitration_id, bytes(m.data), m.dlc, m.is_extended_id) for m in got] == 2 * [
+        (i, d, len(d), False) for i, d in frames]
+    with pytest.raises(can.CanOperationError):  # one frame SocketCAN would refuse: none is sent
+        a.send_classic_batch([(0x300, b"\x01"), (0x800, b"")])
+    assert b.recv_batch(0.05) == [] and a.stats()["sent"] == 12
 
 
 # -- bounded queues -------------------------------------------------------------------------------
