@@ -140,13 +140,16 @@ def test_same_results_whatever_the_chunking_and_the_worker_count(tmp_path):
     assert ta.equals(tb)
 
 
-def test_numpy_and_compiled_backends_give_the_same_sweep(tmp_path):
-    """Bit for bit: same trajectories and the metric sums accumulated in the same order."""
+@pytest.mark.parametrize("duration", [0.6, pytest.param(2.2, marks=pytest.mark.slow)])
+def test_numpy_and_compiled_backends_give_the_same_sweep(tmp_path, duration):
+    """Bit for bit: same trajectories and the metric sums accumulated in the same order. (Each member of a
+    batch on either backend is the single run bit for bit, over 2.5 s: tests/test_batch_equivalence.py;
+    here the sweep's rows: the fast lane's 0.6 s runs cost a fifth of the numpy engine's time.)"""
     from mwov_hil.control.batch.jit import HAVE_NUMBA
 
     if not HAVE_NUMBA:
         pytest.skip("numba is not installed (pip install -e '.[sweep]')")
-    spec = load_spec(write_spec(tmp_path, samples=3, chunk=3, duration=2.2))
+    spec = load_spec(write_spec(tmp_path, samples=3, chunk=3, duration=duration))
     run_sweep(spec, tmp_path / "n", workers=1, backend="numpy")
     run_sweep(spec, tmp_path / "c", workers=1, backend="compiled")
     tn = pq.read_table(tmp_path / "n" / "runs.parquet").sort_by("run_id")
@@ -156,7 +159,7 @@ def test_numpy_and_compiled_backends_give_the_same_sweep(tmp_path):
 
 def test_interrupted_sweep_resumes_without_recomputing(tmp_path):
     """A real interruption: the sweep process is killed (SIGKILL) after some chunks, then run again."""
-    spec_path = write_spec(tmp_path, samples=6, chunk=3, duration=2.1)
+    spec_path = write_spec(tmp_path, samples=6, chunk=3, duration=1.0)  # a chunk: ~3000 steps on numpy
     out = tmp_path / "out"
     cmd = [PY, "-m", "mwov_hil", "sweep", str(spec_path), "-o", str(out), "-j", "1", "--backend", "numpy",
            "--no-plots", "--json"]
@@ -186,9 +189,9 @@ def test_interrupted_sweep_resumes_without_recomputing(tmp_path):
     ref = tmp_path / "ref"  # (the backends agree bit for bit, see above; auto is the fast one)
     run_sweep(load_spec(spec_path), ref, workers=1)
     assert t.equals(pq.read_table(ref / "runs.parquet").sort_by("run_id"))
-    # a finished sweep run again computes nothing
-    again = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout)["stats"]
-    assert again["computed_runs"] == 0 and again["resumed_runs"] == 18
+    # a finished sweep run again computes nothing (in this process: the command's resume was shown above)
+    again = run_sweep(load_spec(spec_path), out, workers=1, backend="numpy")
+    assert (again.computed_runs, again.resumed_runs) == (0, 18)
 
 
 def test_other_sweep_in_the_directory_is_refused(tmp_path, capsys):
@@ -270,6 +273,7 @@ def test_docs_sweep_specs_load():
     assert os.path.exists(root.parent / "sweeps.md")
 
 
+@pytest.mark.slow  # two 30 s runs: a documented figure (the study's worst runs, docs/sweeps.md)
 @pytest.mark.parametrize("name,controller", [("nnasmc-robust-worst1-run7869.toml", "nnasmc-robust"),
                                              ("pid-worst1-run1869.toml", "pid")])
 def test_committed_worst_runs_of_the_study_reproduce(name, controller):
