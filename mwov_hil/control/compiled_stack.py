@@ -16,6 +16,7 @@ and the outer PID's state are copied out of the buffer before that step and back
 
 from __future__ import annotations
 
+import struct
 from typing import Any, Callable
 
 from mwov_hil.control.compiled import CompiledInner
@@ -45,7 +46,10 @@ class CompiledStack:
         self._io, self._k = io, k
         for o, v in constants(stack):
             k[o] = v
-        self._in = io[IO_Q:IO_Q + 18]  # q, q', the reference (9), the guard's limit
+        # q, q', the reference (9), the guard's limit: packed straight into the buffer (struct.pack_into
+        # costs about half of a numpy slice assignment from a tuple of Python floats)
+        self._pack_in = struct.Struct("18d").pack_into
+        self._in_at = (inner.np_ + inner.ns + IO_Q) * 8
         self._out = io[IO_QD:IO_OUT + 9]  # q_d, q_d', q_d'', u, s, f_hat, pose, outer error, ok, clamped, active
         self.push()
         inner.run(cycle, inner._buf.copy())  # compile (or load) now, not in the first 1 ms cycle
@@ -90,21 +94,23 @@ class CompiledStack:
             st._ramp_k += 1
             st._set_limit(st.torque_limit_nm * st._ramp_k / n)
         r, v, a = ref
-        self._in[:] = (q[0], q[1], q[2], q[3], qdot[0], qdot[1], qdot[2], qdot[3],
-                       r[0], r[1], r[2], v[0], v[1], v[2], a[0], a[1], a[2], st.guard.limit)
-        self._cycle(self.inner._buf, self.inner.np_, self.inner.ns)
+        inner = self.inner
+        buf = inner._buf
+        self._pack_in(buf, self._in_at, q[0], q[1], q[2], q[3], qdot[0], qdot[1], qdot[2], qdot[3],
+                      r[0], r[1], r[2], v[0], v[1], v[2], a[0], a[1], a[2], st.guard.limit)
+        self._cycle(buf, inner.np_, inner.ns)
         o = self._out.tolist()
         st.q_d, st.qd_dot, st.qd_ddot = o[0:4], o[4:8], o[8:12]
         u = o[12:16]
         st.pose = (o[24], o[25], o[26])
         st.outer.error = (o[27], o[28], o[29])
-        self.inner.stepped(o[32] == 1.0, o[16:20], o[20:24])
+        inner.stepped(o[32] == 1.0, o[16:20], o[20:24])
         if o[31]:
             st.guard.saturated += int(o[31])
         if o[30] != 1.0:
             # Non-finite output: the controller's internal state cannot be trusted; start it afresh.
             st.guard.nonfinite += 1
             st.faults += 1
-            self.inner.reset()
+            inner.reset()
         st.u = u
         return u
