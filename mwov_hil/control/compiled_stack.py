@@ -48,7 +48,7 @@ class CompiledStack:
             k[o] = v
         # q, q', the reference (9), the guard's limit: packed straight into the buffer (struct.pack_into
         # costs about half of a numpy slice assignment from a tuple of Python floats)
-        self._pack_in = struct.Struct("18d").pack_into
+        self._pack_in: Callable[..., None] = struct.Struct("18d").pack_into
         self._in_at = (inner.np_ + inner.ns + IO_Q) * 8
         self._out = io[IO_QD:IO_OUT + 9]  # q_d, q_d', q_d'', u, s, f_hat, pose, outer error, ok, clamped, active
         self.push()
