@@ -112,6 +112,103 @@ def pytest_sessionstart(session):
     from proc_guard import ProcessGuard
 
     _GUARD = ProcessGuard()
+    _count_compiles()
+
+
+# --- each numba kernel compiled once per session, not once per xdist worker ---------------------------------
+# numba caches a compiled kernel on disk (cache=True), but two processes that first call a kernel at the same
+# time both compile it (10-60 s of a core each, ~30 kernels cold after a fresh clone or an edit). So under
+# xdist a worker takes a lock per kernel (a file in a directory the controlling process made) around numba's
+# compile: the second worker to need a kernel waits for the first, then loads what it cached. The lock is
+# taken only where numba compiles for a new signature in this process (its dispatch path never gets here
+# once it has one), outermost first: a process-wide lock, then the kernel's, then numba's own.
+_OUR_LOCKS = ""  # made here (removed at the end of the session)
+if not _WORKER and "_MWOV_TEST_NUMBA_LOCKS" not in os.environ:
+    os.environ["_MWOV_TEST_NUMBA_LOCKS"] = _OUR_LOCKS = tempfile.mkdtemp(prefix="mwov-numba-locks-")
+
+
+def _one_compile_per_kernel() -> None:
+    locks = os.environ.get("_MWOV_TEST_NUMBA_LOCKS")
+    if not (_WORKER and locks and os.path.isdir(locks)):
+        return
+    try:
+        from numba.core.dispatcher import Dispatcher
+    except ImportError:
+        return
+    import fcntl
+    import functools
+    import hashlib
+    import threading
+
+    if getattr(Dispatcher.compile, "_mwov_locked", False):
+        return
+    compile_ = Dispatcher.compile
+    here = threading.RLock()
+
+    @functools.wraps(compile_)
+    def compile(self, sig):
+        fn = self.py_func
+        key = f"{fn.__module__}.{fn.__qualname__}@{fn.__code__.co_filename}"
+        with here, open(os.path.join(locks, hashlib.sha1(key.encode()).hexdigest()), "a") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            return compile_(self, sig)  # (closing the file releases the lock)
+
+    compile._mwov_locked = True
+    Dispatcher.compile = compile
+
+
+_one_compile_per_kernel()
+
+
+# Each process counts what numba really compiled (a cache miss; a kernel loaded from the cache is no compile),
+# outermost compiles only, and the session's summary says so: after the warm-up above the workers compile
+# nothing of the kernels (the check that the cache is hit).
+_COMPILES: list[tuple[str, float]] = []
+
+
+def _count_compiles() -> None:
+    if hasattr(pytest, "_mwov_compile_listener"):
+        return
+    try:
+        from numba.core import event
+    except ImportError:
+        return
+    import time
+
+    class _Outermost(event.Listener):
+        depth, t0, name = 0, 0.0, ""
+
+        def on_start(self, ev):
+            if self.depth == 0:
+                self.t0 = time.perf_counter()
+                disp = (ev.data or {}).get("dispatcher")
+                fn = getattr(disp, "py_func", None)
+                self.name = f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', '?')}"
+            self.depth += 1
+
+        def on_end(self, ev):
+            self.depth -= 1
+            if self.depth == 0:
+                _COMPILES.append((self.name, time.perf_counter() - self.t0))
+
+    listener = _Outermost()
+    event.register("numba:compile", listener)
+    pytest._mwov_compile_listener = listener  # type: ignore[attr-defined]
+
+
+def _compile_summary(compiles) -> str:
+    if not compiles:
+        return "numba compiles during the tests: none (every kernel loaded from the cache)"
+    total = sum(s for _, s in compiles)
+    top = sorted(compiles, key=lambda c: -c[1])[:5]
+    import re
+
+    def short(name: str) -> str:  # module's last part (a generated engine's without its digest) and function
+        mod, _, fn = name.rpartition(".")
+        return f"{re.sub(r'_[0-9a-f]{16}$', '', mod.rpartition('.')[2])}.{fn}"
+
+    return (f"numba compiles during the tests: {len(compiles)} in {total:.1f} s; longest: "
+            + ", ".join(f"{short(n)} {s:.1f} s" for n, s in top))
 
 
 def pytest_runtest_logfinish(nodeid, location):
@@ -125,14 +222,29 @@ _WORKER_LEFTOVERS: list[str] = []  # under xdist: what the workers' guards found
 @pytest.hookimpl(optionalhook=True)  # (a hook of pytest-xdist)
 def pytest_testnodedown(node, error):
     _WORKER_LEFTOVERS.extend(getattr(node, "workeroutput", {}).get("mwov_leftovers", []))
+    _WORKER_COMPILES.extend(tuple(c) for c in getattr(node, "workeroutput", {}).get("mwov_compiles", []))
+
+
+_WORKER_COMPILES: list[tuple[str, float]] = []
+
+
+def pytest_terminal_summary(terminalreporter):
+    if hasattr(terminalreporter.config, "workerinput"):
+        return
+    terminalreporter.write_line(_compile_summary(_COMPILES + _WORKER_COMPILES))
 
 
 def pytest_sessionfinish(session, exitstatus):
+    if _OUR_LOCKS:
+        import shutil
+
+        shutil.rmtree(_OUR_LOCKS, ignore_errors=True)
     if _GUARD is None:
         return
     found = [f"  pid {pid}, first seen after {nodeid}: {cmd[:200]}" for pid, nodeid, cmd in _GUARD.leftovers()]
     if hasattr(session.config, "workeroutput"):  # an xdist worker: its terminal is not shown; the controller reports
         session.config.workeroutput["mwov_leftovers"] = found
+        session.config.workeroutput["mwov_compiles"] = [list(c) for c in _COMPILES]
     found += _WORKER_LEFTOVERS
     if not found:
         return

@@ -28,6 +28,7 @@ COMMANDS = [
     ("mwov_hil.cli.import_cmd", "import"),
     ("mwov_hil.cli.replay_cmd", "replay"),
     ("mwov_hil.cli.sweep_cmd", "sweep"),
+    ("mwov_hil.cli.compile_cmd", "compile"),
 ]
 
 

@@ -23,7 +23,6 @@ compile; `warm()` says whether it is cached, so the caller can say so once befor
 from __future__ import annotations
 
 import hashlib
-import marshal
 import os
 from pathlib import Path
 from typing import Any, Callable
@@ -129,12 +128,12 @@ def _cycle_fn(step: Any) -> tuple[Callable[..., bool], Path]:
     key = id(step)
     if key in _CYCLES:
         return _CYCLES[key]
-    from mwov_hil.control.batch.jit import JIT_DIGEST, NUMBA_VERSION, cache_dir, load_generated
+    from mwov_hil.control.batch.jit import JIT_DIGEST, NUMBA_VERSION, cache_dir, code_bytes, load_generated
 
     fn = getattr(step, "py_func", step)
     text = _cycle_source(fn.__module__, fn.__name__)
     digest = hashlib.sha256(text.encode())
-    digest.update(marshal.dumps(fn.__code__))
+    digest.update(code_bytes(fn))
     digest.update(JIT_DIGEST.encode())
     digest.update(NUMBA_VERSION.encode())
     name = f"mwov_cycle_{fn.__module__.rsplit('.', 1)[-1]}_{digest.hexdigest()[:16]}"

@@ -129,6 +129,20 @@ def load_generated(name: str, text: str) -> Any:
     return mod
 
 
+def code_bytes(fn: Callable) -> bytes:
+    """`fn`'s compiled code, without the path of the file it came from (marshal keeps co_filename, in nested
+    code objects too): two checkouts of the same code name their generated kernels alike, so one compile
+    serves both and the kernel cache does not grow by a set of kernels per checkout."""
+    import marshal
+    import types
+
+    def strip(c: types.CodeType) -> types.CodeType:
+        consts = tuple(strip(k) if isinstance(k, types.CodeType) else k for k in c.co_consts)
+        return c.replace(co_filename="", co_consts=consts)
+
+    return marshal.dumps(strip(getattr(fn, "py_func", fn).__code__))
+
+
 class KernelUnavailable(ValueError):
     """A kernel cannot reproduce the scalar arithmetic here (the batch then runs on numpy)."""
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import inspect
-import marshal
 import math
 import random
 from pathlib import Path
@@ -32,6 +31,7 @@ from mwov_hil.control.batch.jit import (
     JIT_DIGEST,
     NUMBA_VERSION,
     SCRATCH,
+    code_bytes,
     jit,
     load_generated,
     py_hypot,
@@ -711,7 +711,7 @@ def engine_for(kernel: Any, fast: bool = False) -> Callable[..., None]:
     digest.update(_SELF_DIGEST.encode())
     digest.update(JIT_DIGEST.encode())
     for f in (sfn, rfn):
-        digest.update(marshal.dumps(f.__code__))
+        digest.update(code_bytes(f))
     digest.update(NUMBA_VERSION.encode())
     digest.update(FAST_DIGEST.encode())
     digest.update(b"fast" if fast else b"exact")
