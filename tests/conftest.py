@@ -180,7 +180,7 @@ def _count_compiles() -> None:
 
         def on_start(self, ev):
             if self.depth == 0:
-                self.t0 = time.perf_counter()
+                self.t0 = time.thread_time()  # CPU: the machine may be busy
                 disp = (ev.data or {}).get("dispatcher")
                 fn = getattr(disp, "py_func", None)
                 self.name = f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', '?')}"
@@ -189,7 +189,7 @@ def _count_compiles() -> None:
         def on_end(self, ev):
             self.depth -= 1
             if self.depth == 0:
-                _COMPILES.append((self.name, time.perf_counter() - self.t0))
+                _COMPILES.append((self.name, time.thread_time() - self.t0))
 
     listener = _Outermost()
     event.register("numba:compile", listener)
@@ -207,7 +207,7 @@ def _compile_summary(compiles) -> str:
         mod, _, fn = name.rpartition(".")
         return f"{re.sub(r'_[0-9a-f]{16}$', '', mod.rpartition('.')[2])}.{fn}"
 
-    return (f"numba compiles during the tests: {len(compiles)} in {total:.1f} s; longest: "
+    return (f"numba compiles during the tests: {len(compiles)}, {total:.1f} s of CPU; longest: "
             + ", ".join(f"{short(n)} {s:.1f} s" for n, s in top))
 
 

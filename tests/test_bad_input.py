@@ -231,6 +231,9 @@ CASES: list[tuple[str, list[str], str]] = [
         "--channel must be one word",
     ),
     ("export-output-under-file", ["mwov_hil", "export", "{good}", "--candump", "{notdir}/x.log"], "cannot write"),
+    ("compile-unknown-flag", ["mwov_hil", "compile", "--bogus"], "unrecognized arguments: --bogus"),
+    ("compile-jobs-type", ["mwov_hil", "compile", "-j", "two"], "argument -j/--jobs: invalid int value"),
+    ("compile-jobs-zero", ["mwov_hil", "compile", "-j", "0"], "--jobs must be >= 1, got 0"),
     # plant-emulator (all fail before a bus is opened, or on `-i virtual`)
     ("emu-unknown-flag", ["plant_emulator", "--bogus"], "unrecognized arguments: --bogus"),
     ("emu-unknown-scenario", ["plant_emulator", "--scenario", "nope"], "unknown scenario 'nope'"),

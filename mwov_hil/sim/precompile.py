@@ -18,7 +18,7 @@ import dataclasses
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from typing import Callable
+from typing import Callable, Sequence
 
 #: a task: (family, controller name or "") — family "engine" (`sim`/sweeps, --math exact), "engine-fast"
 #: (--math fast), "cycle" (the HIL loop's compiled inner controller), "plant" (the emulator's RK4)
@@ -73,11 +73,12 @@ def _timed(task: Task) -> float:
     return time.perf_counter() - t0
 
 
-def precompile(jobs: int = 1, on_done: Callable[[Task, float, int, int], None] | None = None) -> float:
-    """Compile every kernel of `tasks()`, in `jobs` processes (1: in this one; more: child processes, each
-    importing once and taking the next kernel when it is free). `on_done(task, seconds, done, total)` after
-    each. Returns the wall seconds; a kernel that fails to compile raises its error here."""
-    todo = tasks()
+def precompile(jobs: int = 1, on_done: Callable[[Task, float, int, int], None] | None = None,
+               only: Sequence[Task] | None = None) -> float:
+    """Compile every kernel of `tasks()` (or `only` these), in `jobs` processes (1: in this one; more: child
+    processes, each importing once and taking the next kernel when it is free). `on_done(task, seconds, done,
+    total)` after each. Returns the wall seconds; a kernel that fails to compile raises its error here."""
+    todo = list(tasks() if only is None else only)
     t0 = time.perf_counter()
     if jobs <= 1:
         for k, t in enumerate(todo, 1):
