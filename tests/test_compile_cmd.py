@@ -17,8 +17,8 @@ def test_list_names_every_kernel_family(tmp_path):
         return
     rows = [line.split() for line in r.stdout.splitlines()]
     assert [tuple(row + [""])[:2] for row in rows] == tasks()
-    assert {row[0] for row in rows} == {"engine", "engine-fast", "cycle", "plant"}
-    assert ["engine", "nnasmc-robust"] in rows and ["cycle", "nnasmc-robust"] in rows
+    assert {row[0] for row in rows} == {"engine", "engine-fast", "stack", "cycle", "plant"}
+    assert ["engine", "nnasmc-robust"] in rows and ["stack", "nnasmc-robust"] in rows
 
 
 @pytest.mark.skipif(not HAVE_NUMBA, reason="nothing to compile without numba")

@@ -8,9 +8,10 @@ non-finite reset). The scalar object stays inside as the reference and for what 
 model: while `frozen` (an operator stop) the scalar object steps, with the kernel's state copied into
 it first and back out after.
 
-Only controllers whose kernel state maps one to one onto the scalar object's are wrapped (`SYNC`);
-for any other controller, without numba, or with MWOV_HIL_CONTROL=python, `compile_inner` returns
-None and the loop runs the Python reference unchanged.
+Every controller with a kernel is wrapped (`SYNC`: how its kernel state maps one to one onto the
+scalar object's, and where its kernel reads the torque limit, which the soft start changes every
+step); for any other controller (nnasmc's joint layout), without numba, or with
+MWOV_HIL_CONTROL=python, `compile_inner` returns None and the loop runs the Python reference unchanged.
 
 The call into the kernel goes through one small generated function per kernel, `cycle(buf, ...)`,
 whose arguments are one float64 buffer and its offsets: numba unboxes each array argument on every
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
@@ -31,8 +33,16 @@ import numpy as np
 
 from mwov_hil.control.base import InnerController, Vec4
 
-#: how a kernel's state row maps onto the scalar object: (to_scalar(state, inner), from_scalar(inner, state))
-Sync = tuple[Callable[[np.ndarray, Any], None], Callable[[Any, np.ndarray], None]]
+@dataclass(frozen=True)
+class Sync:
+    """How a kernel's state row maps onto the scalar object, one to one: `to(state, inner)` writes the
+    row into the scalar object, `from_(inner, state)` the scalar object into the row. `limit`: where the
+    kernel's parameter row holds the torque limit (the observers' anti-windup and dob's applied torque
+    read it), which the soft start changes every step; None for kernels that read no limit."""
+
+    to: Callable[[np.ndarray, Any], None]
+    from_: Callable[[Any, np.ndarray], None]
+    limit: int | None = None
 
 
 def _robust_to(st: np.ndarray, m: Any) -> None:
@@ -74,19 +84,92 @@ def _none(*_: Any) -> None:
     """A controller without state (SMC eq 13 integrates nothing)."""
 
 
-#: controllers run compiled in the loop: their kernel reads no torque limit (the soft start changes it
-#: every step) and its state is the scalar object's, one to one
+def _rows(st: np.ndarray, o: int, n: int) -> list[list[float]]:
+    """n rows of 4 from st[o:] (a scalar object's per-wheel lists)."""
+    return [st[o + 4 * j:o + 4 * j + 4].tolist() for j in range(n)]
+
+
+def _eso_to(st: np.ndarray, m: Any) -> None:
+    """The observer block every ESO kernel starts with: z (4 rows of 4, n_ext + 1 used), started, a_prev."""
+    m.eso.z = _rows(st, 0, m.eso.n)
+    m.eso.started = bool(st[16] == 1.0)
+    m._a = st[17:21].tolist()
+
+
+def _eso_from(m: Any, st: np.ndarray) -> None:
+    st[:16] = 0.0
+    for j, row in enumerate(m.eso.z):
+        st[4 * j:4 * j + 4] = row
+    st[16] = float(m.eso.started)
+    st[17:21] = m._a
+
+
+def _dob_to(st: np.ndarray, m: Any) -> None:
+    m.d_hat, m.x1, m.x2, yp, m.u_prev = _rows(st, 0, 5)
+    m.y_prev = yp if st[20] == 1.0 else None
+
+
+def _dob_from(m: Any, st: np.ndarray) -> None:
+    yp = m.y_prev
+    for j, row in enumerate((m.d_hat, m.x1, m.x2, [0.0] * 4 if yp is None else yp, m.u_prev)):
+        st[4 * j:4 * j + 4] = row
+    st[20] = 0.0 if yp is None else 1.0
+
+
+def _eso_nn_to(st: np.ndarray, m: Any) -> None:
+    _eso_to(st, m)
+    m._f, m.lp1, m.lp2 = _rows(st, 21, 3)
+    ns, nph = m.n_speed, m.n_phase
+    o = 33 + 4 * ns
+    m.ws = [st[33 + ns * i:33 + ns * (i + 1)].tolist() for i in range(4)]
+    m.wp = [st[o + nph * i:o + nph * (i + 1)].tolist() for i in range(4)]
+    # (the scalar `basis` is what the last step used, for figures only: no step reads it)
+
+
+def _eso_nn_from(m: Any, st: np.ndarray) -> None:
+    _eso_from(m, st)
+    for j, row in enumerate((m._f, m.lp1, m.lp2)):
+        st[21 + 4 * j:25 + 4 * j] = row
+    ns, nph = m.n_speed, m.n_phase
+    st[33:33 + 4 * ns] = [v for r in m.ws for v in r]
+    st[33 + 4 * ns:33 + 4 * (ns + nph)] = [v for r in m.wp for v in r]
+
+
+def _ripple_to(st: np.ndarray, m: Any) -> None:
+    _eso_to(st, m)
+    m.y_prev = st[21:25].tolist() if st[25] == 1.0 else None
+    m.wsum, m.c, m.hc, knot, al, m.r1, m.r2, m.c1, m.c2 = _rows(st, 26, 9)
+    m.basis = [(int(j), a) for j, a in zip(knot, al)]
+    n = m.n_knots
+    m.wq = [st[62 + n * i:62 + n * (i + 1)].tolist() for i in range(4)]
+
+
+def _ripple_from(m: Any, st: np.ndarray) -> None:
+    _eso_from(m, st)
+    yp = m.y_prev
+    st[21:25] = [0.0] * 4 if yp is None else yp
+    st[25] = 0.0 if yp is None else 1.0
+    rows = (m.wsum, m.c, m.hc, [float(j) for j, _ in m.basis], [a for _, a in m.basis], m.r1, m.r2, m.c1, m.c2)
+    for j, row in enumerate(rows):
+        st[26 + 4 * j:30 + 4 * j] = row
+    st[62:62 + 4 * m.n_knots] = [v for r in m.wq for v in r]
+
+
+#: controllers run compiled in the loop: every one whose kernel state is the scalar object's, one to one
+#: (the state layouts are the kernels' own, in control/batch/<name>.py)
 SYNC: dict[str, Sync] = {
-    "nnasmc-robust": (_robust_to, _robust_from),
-    "nnasmc": (_nnasmc_to, _nnasmc_from),  # the per-wheel layout (the joint one has no kernel: KernelUnavailable)
-    "pid": (_pid_to, _pid_from),
-    "smc": (_none, _none),
-    "smc-sat": (_none, _none),
-    "smc-tanh": (_none, _none),
+    "nnasmc-robust": Sync(_robust_to, _robust_from),
+    "nnasmc": Sync(_nnasmc_to, _nnasmc_from),  # the per-wheel layout (the joint one has no kernel: KernelUnavailable)
+    "pid": Sync(_pid_to, _pid_from),
+    "smc": Sync(_none, _none),
+    "smc-sat": Sync(_none, _none),
+    "smc-tanh": Sync(_none, _none),
+    "smc-eso": Sync(_eso_to, _eso_from, limit=5),
+    "adrc": Sync(_eso_to, _eso_from, limit=4),
+    "dob": Sync(_dob_to, _dob_from, limit=3),
+    "nnasmc-eso": Sync(_eso_nn_to, _eso_nn_from, limit=5),
+    "nnasmc-ripple": Sync(_ripple_to, _ripple_from, limit=5),
 }
-
-_SCRATCH = 64
-
 
 def _kernel_for(name: str) -> Any:
     from mwov_hil.control.batch import BATCH_CONTROLLERS
@@ -104,42 +187,67 @@ def available(name: str) -> bool:
     return HAVE_NUMBA and _kernel_for(name) is not None
 
 
-def _cycle_source(step_mod: str, step_name: str) -> str:
+def _cycle_source(step_mod: str, step_name: str, stack: bool) -> str:
+    """`cycle(b, np_, ns)`: the inner kernel's step on the buffer's views (stack_kernel.py's io layout);
+    with `stack`, ControlStack.step's arithmetic around it too (control/compiled_stack.py)."""
+    from mwov_hil.control.stack_kernel import IO_N
+    call = ("step(p, st, io[0:4], io[4:8], io[18:22], io[22:26], io[26:30], io[30:34], io[34:42], "
+            "io[51:115])")
+    body = (f"    stack_pre(k, io)\n    active = {call}\n    stack_guard(io, active)\n    return active\n"
+            if stack else f"    return {call}\n")
     return (f'"""Generated by {__name__} for {step_mod} (do not edit)."""\n'
             "import numba\n"
-            f"from {step_mod} import {step_name} as step\n\n\n"
+            f"from {step_mod} import {step_name} as step\n"
+            + ("from mwov_hil.control.stack_kernel import stack_guard, stack_pre\n" if stack else "")
+            + "\n\n"
             "@numba.njit(cache=True, error_model='numpy')\n"
             "def cycle(b, np_, ns):\n"
             "    p = b[0:np_]\n"
-            "    o = np_\n"
-            "    st = b[o:o + ns]\n"
-            "    o += ns\n"
-            "    io = b[o:o + 20]\n"
-            "    o += 20\n"
-            "    return step(p, st, io[0:4], io[4:8], io[8:12], io[12:16], io[16:20], b[o:o + 4], b[o + 4:o + 12],\n"
-            "                b[o + 12:o + 12 + 64])\n")
+            "    st = b[np_:np_ + ns]\n"
+            "    o = np_ + ns\n"
+            f"    io = b[o:o + {IO_N}]\n"
+            f"    k = b[o + {IO_N}:]\n"
+            + body)
 
 
-_CYCLES: dict[int, tuple[Callable[..., bool], Path]] = {}
+def _sources_digest() -> str:
+    """Of every module a generated cycle compiles in: numba's cache checks only the generated file itself,
+    so an edit of a kernel or of a helper it inlines must give the cycle another name."""
+    here = Path(__file__).parent
+    h = hashlib.sha256()
+    for f in sorted([*(here / "batch").glob("*.py"), here / "stack_kernel.py"]):
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
-def _cycle_fn(step: Any) -> tuple[Callable[..., bool], Path]:
-    """The generated `cycle` for this kernel's step, and the module file it lives in."""
-    key = id(step)
+_CYCLES: dict[tuple[int, bool], tuple[Callable[..., bool], Path]] = {}
+
+
+def _cycle_fn(step: Any, stack: bool = False) -> tuple[Callable[..., bool], Path]:
+    """The generated `cycle` for this kernel's step (with the stack around it, or not), and its module file."""
+    key = (id(step), stack)
     if key in _CYCLES:
         return _CYCLES[key]
     from mwov_hil.control.batch.jit import JIT_DIGEST, NUMBA_VERSION, cache_dir, code_bytes, load_generated
 
     fn = getattr(step, "py_func", step)
-    text = _cycle_source(fn.__module__, fn.__name__)
+    text = _cycle_source(fn.__module__, fn.__name__, stack)
     digest = hashlib.sha256(text.encode())
     digest.update(code_bytes(fn))
     digest.update(JIT_DIGEST.encode())
     digest.update(NUMBA_VERSION.encode())
-    name = f"mwov_cycle_{fn.__module__.rsplit('.', 1)[-1]}_{digest.hexdigest()[:16]}"
+    digest.update(_sources_digest().encode())
+    kind = "stack" if stack else "cycle"
+    name = f"mwov_{kind}_{fn.__module__.rsplit('.', 1)[-1]}_{digest.hexdigest()[:16]}"
     mod = load_generated(name, text)
     _CYCLES[key] = (mod.cycle, cache_dir() / f"{name}.py")
     return _CYCLES[key]
+
+
+def whole_stack() -> bool:
+    """Does the loop compile the whole ControlStack.step (the default) or only its inner controller
+    (MWOV_HIL_CONTROL=inner, for comparisons)?"""
+    return os.environ.get("MWOV_HIL_CONTROL", "").lower() != "inner"
 
 
 def warm(name: str) -> bool:
@@ -148,7 +256,7 @@ def warm(name: str) -> bool:
     if kernel is None:
         return False
     try:
-        _, path = _cycle_fn(kernel.step)
+        _, path = _cycle_fn(kernel.step, whole_stack())
     except OSError:
         return False
     cache = path.parent / "__pycache__"
@@ -162,7 +270,7 @@ class CompiledInner(InnerController):
         product sums in an order the kernel does not know); use the scalar object then.
     :raises OSError: no writable kernel cache."""
 
-    def __init__(self, scalar: InnerController, kernel: Any, sync: Sync) -> None:
+    def __init__(self, scalar: InnerController, kernel: Any, sync: Sync, eager: bool = True) -> None:
         # (no super().__init__: every parameter lives in `scalar`; what the base class holds is read from it)
         self.scalar = scalar
         self.name = scalar.name
@@ -170,20 +278,25 @@ class CompiledInner(InnerController):
         self.p, self.dt, self.m0, self.d0 = scalar.p, scalar.dt, scalar.m0, scalar.d0
         self._m0, self._m0inv, self._m0_flat = scalar._m0, scalar._m0inv, scalar._m0_flat
         self._kernel = kernel
-        self._to, self._from = sync
+        self._to, self._from, self._lim = sync.to, sync.from_, sync.limit
+        from mwov_hil.control.stack_kernel import IO_N, IO_Q, IO_QD, IO_U, K_N
+
         P, S = kernel.pack([scalar])
         self.np_, self.ns = P.shape[1], S.shape[1]
         o = self.np_ + self.ns
-        self._buf = np.zeros(o + 20 + 4 + 8 + _SCRATCH)
+        # one buffer: parameters, state, a cycle's numbers (stack_kernel.py's io) and the stack's block
+        self._buf = np.zeros(o + IO_N + K_N)
         self._buf[:self.np_] = P[0]
         self._p = self._buf[:self.np_]
         self._st = self._buf[self.np_:o]
-        self._io = self._buf[o:o + 20]
-        self._u = self._buf[o + 20:o + 24]
-        self._sf = self._buf[o + 24:o + 32]
+        self.io = self._buf[o:o + IO_N]
+        self.k = self._buf[o + IO_N:]
+        self._in_a, self._in_b = self.io[IO_Q:IO_Q + 8], self.io[IO_QD:IO_QD + 12]
+        self._out = self.io[IO_U:IO_U + 12]
         self._from(scalar, self._st)
         self._cycle, _ = _cycle_fn(kernel.step)
-        self._cycle(self._buf.copy(), self.np_, self.ns)  # compile (or load) now, not in the first 1 ms cycle
+        if eager:
+            self.run(self._cycle, self._buf.copy())  # compile (or load) now, not in the first 1 ms cycle
         self._active = False
         self._frozen = False
         self.s = list(scalar.s)
@@ -203,7 +316,9 @@ class CompiledInner(InnerController):
 
     @torque_limit_nm.setter
     def torque_limit_nm(self, v: float) -> None:
-        self.scalar.torque_limit_nm = v  # (the wrapped kernels do not read it: SYNC)
+        self.scalar.torque_limit_nm = v
+        if self._lim is not None:
+            self._p[self._lim] = v  # the kernel reads it from its parameter row (Sync.limit)
 
     @property
     def frozen(self) -> bool:
@@ -242,33 +357,51 @@ class CompiledInner(InnerController):
             u = self.scalar.update(q, qdot, q_d, qd_dot, qd_ddot)
             self.s, self.f_hat = list(self.scalar.s), list(self.scalar.f_hat)
             return u
-        self._io[:] = (*q, *qdot, *q_d, *qd_dot, *qd_ddot)
+        self._in_a[:] = (*q, *qdot)
+        self._in_b[:] = (*q_d, *qd_dot, *qd_ddot)
         self._active = bool(self._cycle(self._buf, self.np_, self.ns))
-        sf = self._sf.tolist()
-        self.s, self.f_hat = sf[:4], sf[4:]
-        return self._u.tolist()
+        v = self._out.tolist()
+        self.s, self.f_hat = v[4:8], v[8:12]
+        return v[:4]
+
+    def run(self, cycle: Callable[..., bool], buf: np.ndarray | None = None) -> bool:
+        """One call of a generated cycle on this controller's buffer (or on `buf`, a copy of it)."""
+        return bool(cycle(self._buf if buf is None else buf, self.np_, self.ns))
+
+    def stepped(self, active: bool, s: list[float], f_hat: list[float]) -> None:
+        """What a cycle that stepped the kernel from outside (control/compiled_stack.py) leaves behind."""
+        self._active, self.s, self.f_hat = active, s, f_hat
 
 
-def compile_inner(inner: InnerController) -> CompiledInner | None:
-    """`inner` stepped by its compiled kernel, or None where that is not available (module docstring)."""
+def compile_inner(inner: InnerController, eager: bool = True) -> CompiledInner | None:
+    """`inner` stepped by its compiled kernel, or None where that is not available (module docstring).
+    eager: compile (or load) its cycle now rather than at the first `update`."""
     if isinstance(inner, CompiledInner) or not available(inner.name):
         return None
     from mwov_hil.control.batch.jit import KernelUnavailable
 
     try:
-        return CompiledInner(inner, _kernel_for(inner.name), SYNC[inner.name])
+        return CompiledInner(inner, _kernel_for(inner.name), SYNC[inner.name], eager)
     except (KernelUnavailable, OSError):
         return None
 
 
-def compile_stack(stack: Any) -> bool:
+def compile_stack(stack: Any, whole: bool | None = None) -> bool:
     """Put the compiled form of `stack`'s inner controller in its place (a ControlStack, before it
-    first steps or at any point: the kernel takes over the scalar object's state). False: it stays
-    on the Python reference."""
-    c = compile_inner(stack.inner)
+    first steps or at any point: the kernel takes over the scalar object's state), and with `whole`
+    (default: whole_stack()) the rest of its step as well, in the same compiled call
+    (control/compiled_stack.py). False: it stays on the Python reference."""
+    whole = whole_stack() if whole is None else whole
+    if stack.compiled is not None:
+        return False
+    c = compile_inner(stack.inner, eager=not whole)
     if c is None:
         return False
     c.torque_limit_nm = stack.inner.torque_limit_nm
     c.frozen = stack.inner.frozen
     stack.inner = c
+    if whole:
+        from mwov_hil.control.compiled_stack import CompiledStack
+
+        stack.compiled = CompiledStack(stack, c, _cycle_fn(c._kernel.step, stack=True)[0])
     return True

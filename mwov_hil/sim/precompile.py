@@ -21,7 +21,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Callable, Sequence
 
 #: a task: (family, controller name or "") — family "engine" (`sim`/sweeps, --math exact), "engine-fast"
-#: (--math fast), "cycle" (the HIL loop's compiled inner controller), "plant" (the emulator's RK4)
+#: (--math fast), "stack" (the HIL loop's whole compiled control step), "cycle" (its compiled inner controller
+#: alone: MWOV_HIL_CONTROL=inner), "plant" (the emulator's RK4)
 Task = tuple[str, str]
 
 
@@ -39,7 +40,7 @@ def tasks() -> list[Task]:
             continue
         out += [("engine", name), ("engine-fast", name)]
         if available(name):
-            out.append(("cycle", name))
+            out += [("stack", name), ("cycle", name)]
     out.append(("plant", ""))
     return out
 
@@ -54,11 +55,11 @@ def compile_one(task: Task) -> None:
         from mwov_hil.sim.batch import simulate_batch
 
         simulate_batch([sc], name, backend="compiled", math="fast" if family == "engine-fast" else "exact")
-    elif family == "cycle":
-        from mwov_hil.control.compiled import compile_inner
+    elif family in ("stack", "cycle"):
+        from mwov_hil.control.compiled import compile_stack
         from mwov_hil.scenarios.build import build_stack
 
-        compile_inner(build_stack(sc, name).inner)  # CompiledInner calls its cycle once
+        compile_stack(build_stack(sc, name), whole=family == "stack")  # (each calls its kernel once)
     elif family == "plant":
         from mwov_hil.model.plant_compiled import make_plant
 
