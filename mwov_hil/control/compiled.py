@@ -24,7 +24,6 @@ compile; `warm()` says whether it is cached, so the caller can say so once befor
 from __future__ import annotations
 
 import hashlib
-import marshal
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -229,12 +228,12 @@ def _cycle_fn(step: Any, stack: bool = False) -> tuple[Callable[..., bool], Path
     key = (id(step), stack)
     if key in _CYCLES:
         return _CYCLES[key]
-    from mwov_hil.control.batch.jit import JIT_DIGEST, NUMBA_VERSION, cache_dir, load_generated
+    from mwov_hil.control.batch.jit import JIT_DIGEST, NUMBA_VERSION, cache_dir, code_bytes, load_generated
 
     fn = getattr(step, "py_func", step)
     text = _cycle_source(fn.__module__, fn.__name__, stack)
     digest = hashlib.sha256(text.encode())
-    digest.update(marshal.dumps(fn.__code__))
+    digest.update(code_bytes(fn))
     digest.update(JIT_DIGEST.encode())
     digest.update(NUMBA_VERSION.encode())
     digest.update(_sources_digest().encode())
