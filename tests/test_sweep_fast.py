@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -198,23 +196,24 @@ def test_rotation_recurrence_and_angle_wrap():
 
 
 @needs_numba
-def test_sweep_command_math_fast(tmp_path):
+def test_sweep_command_math_fast(tmp_path, capsys):
+    """The command's --math, through its entry point in this process (the fast kernels it needs are compiled
+    once per process: an interpreter of its own compiled them again, ~40 s of CPU on a cold machine; the sweep
+    command end to end in its own process: tests/test_sweep.py's interrupted sweep)."""
+    from mwov_hil.cli.main import main
+
     spec = tmp_path / "s.toml"
     spec.write_text(
         '[sweep]\nname = "f"\nbase = "case2"\nsamples = 4\nsampler = "random"\nseed = 2\nchunk = 2\nworst = 0\n'
         '[scenario]\nduration_s = 0.5\n[params]\n"disturbance.amplitude_nm" = { uniform = [5.0, 30.0] }\n'
         '"sensing.speed_noise_rad_s" = { uniform = [0.0, 0.05] }\n[controllers.nnasmc-robust]\n'
     )
-    cmd = [sys.executable, "-m", "mwov_hil", "sweep", str(spec), "--no-plots", "-j", "1"]
-    r = subprocess.run(
-        [*cmd, "-o", str(tmp_path / "fast"), "--math", "fast"], capture_output=True, text=True, timeout=600
-    )
-    assert r.returncode == 0, r.stderr
-    assert "math fast 4" in r.stdout
-    bad = subprocess.run(
-        [*cmd, "-o", str(tmp_path / "bad"), "--math", "rough"], capture_output=True, text=True, timeout=600
-    )
-    assert bad.returncode == 2 and "--math" in bad.stderr
+    cmd = ["sweep", str(spec), "--no-plots", "-j", "1"]
+    assert main([*cmd, "-o", str(tmp_path / "fast"), "--math", "fast"]) == 0
+    assert "math fast 4" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as bad:  # argparse's refusal: usage and the error, exit 2
+        main([*cmd, "-o", str(tmp_path / "bad"), "--math", "rough"])
+    assert bad.value.code == 2 and "--math" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
 
 
