@@ -792,7 +792,12 @@ def test_heartbeat_loss_alone_is_lost(rigs):
     # the estimates still flow but are no longer taken: the gate needs a live heartbeat
     s = [w.samples for w in r.drive.wheels]
     g = r.drive.extra_counters()["estimates_gated"]
-    r.run(50, torque=lambda ws: [0.0] * 4)
+    # > 100 gated estimates (25 periods of four axes' 1 kHz estimates); a loaded host delivers them more
+    # slowly, so the test waits for them (at most 3 s of periods) instead of counting a fixed 50 periods
+    for _ in range(300):
+        r.run(10, torque=lambda ws: [0.0] * 4)
+        if r.drive.extra_counters()["estimates_gated"] > g + 100:
+            break
     assert [w.samples for w in r.drive.wheels] == s
     assert r.drive.extra_counters()["estimates_gated"] > g + 100
 

@@ -450,7 +450,9 @@ class OdriveDrive(DriveSystem):
         # One estimate per axis taken in closed loop, so the first control step has fresh samples.
         for n in self.nodes:
             self.io.request(can_id(n, CMD_GET_ENCODER_ESTIMATES), 8)
-        self._wait(min(end, clock() + 0.5) if self.lockstep else clock(), self.all_fresh, feed=False)
+        # lockstep: wait for them up to the activation's own deadline (a loaded host answers late, and no
+        # torque is due before the first step); real time: take what has come, the first cycles poll on
+        self._wait(end if self.lockstep else clock(), self.all_fresh, feed=False)
         self.activated = True
         for i in range(4):
             self._judge(i)
