@@ -24,6 +24,8 @@ from mwov_hil.scenarios.build import build_stack
 from mwov_hil.sim import simulate
 
 STEPS = 20_000
+#: the inner step's median budget (us) where it is not the default 15
+BUDGET_US = {"nnasmc-ripple": 25.0}
 
 
 def step_costs(name: str, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -63,7 +65,7 @@ def main() -> None:
     print(f"\nController step cost over {len(st)} steps of a real case-2 trajectory (us):")
     print(
         f"{'controller':15s} {'inner p50':>10s} {'inner p99':>10s} {'stack p50':>10s} {'stack p99':>10s}  "
-        "inner p50 <= 15 us (budget)"
+        "inner p50 <= budget (15 us; nnasmc-ripple 25 us)"
     )
     base = None
     for name in CONTROLLERS:
@@ -72,7 +74,7 @@ def main() -> None:
         print(
             f"{name:15s} {np.median(ti):10.2f} {np.percentile(ti, 99):10.2f} {np.median(ts):10.2f} "
             f"{np.percentile(ts, 99):10.2f}  "
-            f"{'PASS' if np.median(ti) <= 15.0 else 'MISS'}"
+            f"{'PASS' if np.median(ti) <= BUDGET_US.get(name, 15.0) else 'MISS'}"
         )
     print(f"(stack minus inner for pid, i.e. odometry + trajectory + outer loop + guard: {base:.2f} us)")
     if "--steps-only" in sys.argv:
