@@ -41,6 +41,11 @@ def pytest_cmdline_main(config):
         config.option.numprocesses = "auto"  # -> pytest_xdist_auto_num_workers below
         if config.option.dist == "no":
             config.option.dist = "loadgroup"
+    if getattr(config.option, "dist", "no") == "loadgroup":
+        # A worker re-reads the command line, not this option: told nothing, it reports no group names and
+        # loadgroup schedules test by test (a module's fixture then ran once per worker). See
+        # pytest_collection_modifyitems.
+        os.environ["_MWOV_TEST_LOADGROUP"] = "1"
 
 
 @pytest.hookimpl(optionalhook=True)  # (a hook of pytest-xdist)
@@ -85,6 +90,8 @@ def pytest_collection_modifyitems(config, items):
     import sys
 
     if os.environ.get("PYTEST_XDIST_WORKER"):  # (a worker's own `dist` option says "no")
+        if os.environ.get("_MWOV_TEST_LOADGROUP") == "1":
+            config.option.loadgroup = True  # (xdist's worker sends the group names only when this is set)
         for item in items:
             if item.get_closest_marker("xdist_group") is None and (group := _xdist_group(item)):
                 item.add_marker(pytest.mark.xdist_group(group))
