@@ -38,8 +38,8 @@ def _stack_state(st):
 def _side_by_side(controller, sync=None, whole=True):
     """Two stacks of one scenario, one compiled (whole: the whole step, else its inner controller; with
     `sync` instead of the controller's own, if given), stepped on the same measurements of a real plant
-    through the soft start at a low torque limit, an operator freeze and its resume, and a NaN speed.
-    Returns (ref, fast, the first cycle where anything differs or None, cycles with the network active)."""
+    through the soft start at a low torque limit, an operator freeze and its resume, a reset, and a NaN
+    speed. Returns (ref, fast, the first cycle where anything differs or None, cycles with the network active)."""
     sc = dataclasses.replace(load_scenario("case2"), duration_s=3.0)
     lim = Limits(soft_start_s=0.2, torque_limit_nm=6.0)  # (a low limit: the anti-windup paths run too)
     over = OVERRIDES.get(controller)
@@ -54,8 +54,12 @@ def _side_by_side(controller, sync=None, whole=True):
         fast.inner = c
     plant = Plant(sc.plant, sc.start_pose)
     frozen_at, resumed_at, bad_at = 1000, 1300, 2900  # (a NaN speed poisons q_d: every later cycle faults)
+    reset_at = 2000  # (the operator's reset: odometry from the start pose, a fresh reference and controller)
     active = 0
     for k in range(sc.steps):
+        if k == reset_at:
+            ref.reset()
+            fast.reset()
         if k == frozen_at:
             ref.frozen = fast.frozen = True
         if k == resumed_at:
