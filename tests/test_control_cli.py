@@ -18,10 +18,18 @@ def sh(*args, cwd=None):
     return subprocess.run([PY, "-m", "mwov_hil", *args], capture_output=True, text=True, timeout=600, cwd=cwd)
 
 
+#: the log written by the scalar loop (the reference) in the fast lane; by sim's default backend (the
+#: controller's compiled kernel, bit for bit the scalar loop's: tests/test_batch_equivalence.py) in the slow
+#: tier: a kernel compiles on its first use in a process, ~40 s of CPU each on a cold machine
+_LOGGED_BY = ["scalar", pytest.param("auto", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("backend", _LOGGED_BY)
 @pytest.mark.parametrize("controller", ["adrc", "dob", "smc-eso", "nnasmc-eso"])
-def test_replay_of_each_new_controller_with_the_fast_outer_loop_is_bit_identical(controller, sim_study, replay):
+def test_replay_of_each_new_controller_with_the_fast_outer_loop_is_bit_identical(controller, backend, sim_study,
+                                                                                 replay):
     out = sim_study(scenarios=["case2"], controllers=[controller], outers=["fast"], plants=["mismatch"],
-                    duration_s=2, log=True)
+                    duration_s=2, log=True, backend=backend)
     (log,) = out.logs
     res = replay(log)
     assert res.exit_code == 0, res
@@ -29,7 +37,9 @@ def test_replay_of_each_new_controller_with_the_fast_outer_loop_is_bit_identical
 
 
 def test_sim_outer_flag_runs_every_controller_with_each_loop(sim_study):
-    out = sim_study(scenarios=["case1"], controllers=["adrc", "pid"], outers=["paper", "fast"], duration_s=3)
+    # (the scalar loop: what is checked here is the study's plan and its table, not the arithmetic)
+    out = sim_study(scenarios=["case1"], controllers=["adrc", "pid"], outers=["paper", "fast"], duration_s=3,
+                    backend="scalar")
     assert [(r["outer"], r["controller"]) for r in out.rows] == [
         ("paper", "adrc"),
         ("paper", "pid"),
@@ -38,7 +48,8 @@ def test_sim_outer_flag_runs_every_controller_with_each_loop(sim_study):
     ]
     assert [r.scenario.outer_label for r in out.results] == ["paper", "paper", "fast", "fast"]
     # the table shows the outer column when an outer loop is asked for (the command's own printing)
-    t = sh("sim", "--scenario", "case1", "--controller", "adrc", "--outer", "fast", "--duration", "1", "--no-log")
+    t = sh("sim", "--scenario", "case1", "--controller", "adrc", "--outer", "fast", "--duration", "1", "--no-log",
+           "--backend", "scalar")
     assert t.returncode == 0 and "outer" in t.stdout.splitlines()[0] and " fast " in t.stdout
 
 
