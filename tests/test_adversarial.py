@@ -779,16 +779,11 @@ import sys
 from mwov_hil.control.stack import ControlStack
 orig = ControlStack.step
 n = [0]
-def step(self, t, q, qdot):  # the 300th step's controller output is NaN: a broken controller
+def step(self, t, q, qdot):  # the 300th step's wheel speeds are NaN, so the controller's output is NaN
     n[0] += 1
-    if n[0] != 300:
-        return orig(self, t, q, qdot)
-    real = self.inner.update
-    self.inner.update = lambda *a, **k: [float("nan")] * 4
-    try:
-        return orig(self, t, q, qdot)
-    finally:
-        self.inner.update = real
+    # (fed through the step's input, not by patching the inner controller: the loop's compiled step, the
+    # default, never calls the Python controller's update)
+    return orig(self, t, q, qdot if n[0] != 300 else [float("nan")] * 4)
 ControlStack.step = step
 from mwov_hil.cli.main import main
 sys.exit(main(sys.argv[1:]))
@@ -796,11 +791,13 @@ sys.exit(main(sys.argv[1:]))
 
 
 @pytest.mark.realtime
-def test_nan_commands_in_a_real_run_are_a_fault_stop(tmp_path):
+@pytest.mark.parametrize("control", ["compiled", "python"])
+def test_nan_commands_in_a_real_run_are_a_fault_stop(tmp_path, control):
     script = tmp_path / "nan_run.py"
     script.write_text(NAN_RUN)
+    env = dict(ENV, MWOV_HIL_CONTROL="python") if control == "python" else ENV
     p = subprocess.run([PY, str(script), "run", "--duration", "1", "--no-log", *RT], capture_output=True, text=True,
-                       timeout=120, cwd=tmp_path, env=ENV)
+                       timeout=120, cwd=tmp_path, env=env)
     assert "Traceback" not in p.stderr
     assert p.returncode == 3, p.stderr
     assert re.search(r"mwov-hil run: fault stop at t = [\d.]+ s: the controller's torque command was not finite",
