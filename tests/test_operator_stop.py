@@ -69,16 +69,26 @@ def test_a_stop_latches_zero_torque_and_freezes_until_the_reset():
     seen = {}
     K = 2000  # the stop at K + 500 (kept cycles: the ring holds the last sc.steps of them)
 
+    def snapshot(node):
+        # The loop's compiled step keeps the odometry's and the outer PID's state in its buffer: copy it into
+        # the Python stack first (pull), and leave out the buffer's rows that are the cycle's inputs, outputs
+        # and the stack's own state (`_buf`, `io`, `k` and their views); the controller's state is `inner._st`
+        if node.stack.compiled is not None:
+            node.stack.compiled.pull()
+        got = {**state(node.stack.inner, "inner."), **state(node.stack.outer, "outer.")}
+        return {k: v for k, v in got.items()
+                if k not in ("inner._buf", "inner.io", "inner.k", "inner._in_a", "inner._in_b", "inner._out")}
+
     def on_cycle(k, node):
         if k == K + 500:
-            seen["at_stop"] = {**state(node.stack.inner, "inner."), **state(node.stack.outer, "outer.")}
+            seen["at_stop"] = snapshot(node)
             seen["w"] = node.stack.inner.w.copy()
             latch.stop("test")  # taken at the next cycle's feedback
         elif k == K + 600:
             latch.stop("test again")  # a second stop while stopped: noted, nothing more
             seen["health"] = [w.health for w in node.drive.wheels]
         elif k == K + 800:
-            seen["at_reset"] = {**state(node.stack.inner, "inner."), **state(node.stack.outer, "outer.")}
+            seen["at_reset"] = snapshot(node)
             latch.reset("test")  # taken at the next cycle; control from the one after
         elif k == K + 1000:
             latch.reset("test, no stop")  # ignored: nothing is stopped
