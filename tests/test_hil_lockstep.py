@@ -59,16 +59,20 @@ def compare(res, sim):
     return (np.abs(est_h - est_s).max(), np.abs(u_h - u_s).max(), np.abs(tr[:, 1:3] - true_s[:, 0:2]).max(), len(tr))
 
 
+# 3 s in the fast lane (a codec or rounding difference shows on the first cycles: the comparison is bit for bit
+# from the start); the 10 s run, the trajectory's whole first leg, in the slow tier
+@pytest.mark.parametrize("duration_s", [pytest.param(3.0, id="3s"),
+                                        pytest.param(10.0, id="10s", marks=pytest.mark.slow)])
 @pytest.mark.parametrize("controller", ["nnasmc-robust", "smc"])
-def test_lockstep_virtual_matches_simulation(controller):
-    sc = dataclasses.replace(load_scenario("case2"), duration_s=10.0)
+def test_lockstep_virtual_matches_simulation(controller, duration_s):
+    sc = dataclasses.replace(load_scenario("case2"), duration_s=duration_s)
     res = lockstep_virtual(sc, controller)
     sim = simulate(sc, controller)
     d_est, d_u, d_truth, n_truth = compare(res, sim)
     print(f"{controller}: max |est diff| {d_est:.2e} m, max |u diff| {d_u:.4f} N m, max |truth diff| {d_truth:.2e} m")
     assert d_est == 0.0 and d_u == 0.0  # bit for bit
     assert d_truth <= TRUTH_TOL_M
-    assert n_truth == 999  # ground truth at 100 Hz for 10 s (the last one comes with step 10000)
+    assert n_truth == round(100 * duration_s) - 1  # ground truth at 100 Hz (the last one comes with the last step)
     assert res.counters["frames_rejected"] == 0 and res.counters["hold_cycles"] == 0
 
 
