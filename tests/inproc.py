@@ -82,3 +82,13 @@ def run_inprocess(argv: list[str], cwd: Path | str, env: dict[str, str] | None =
                 signal.signal(s, h)
     return subprocess.CompletedProcess(argv, int(code or 0), fd_text[0] + py_out.getvalue(),
                                        fd_text[1] + py_err.getvalue())
+
+
+def cli(*args: str, cwd: Path | str | None = None) -> subprocess.CompletedProcess:
+    """`python -m mwov_hil ARGS` through `main()` in this process (see run_inprocess), in `cwd` or a scratch
+    directory: for tests of what a command does, where the interpreter's start-up is not the subject (each
+    command keeps at least one test through a real `python -m mwov_hil` process)."""
+    if cwd is not None:
+        return run_inprocess(["mwov_hil", *args], cwd)
+    with tempfile.TemporaryDirectory(prefix="cli-") as d:
+        return run_inprocess(["mwov_hil", *args], d)

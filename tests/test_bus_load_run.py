@@ -58,18 +58,19 @@ def test_the_writer_measures_and_the_file_reads_back_the_same(tmp_path):
 
 
 def test_analyze_and_the_report_show_measured_against_predicted(tmp_path):
+    """`analyze` and `report` through their entry point in this process (tests/inproc.py; they only read the
+    file): the slow test beside this one runs them as real processes after a real run."""
+    from inproc import cli
+
     res, _ = _write(tmp_path)
-    r = subprocess.run([sys.executable, "-m", "mwov_hil", "analyze", "--json", str(res.path)], capture_output=True,
-                       text=True, cwd=ROOT, timeout=120)
+    r = cli("analyze", "--json", str(res.path), cwd=ROOT)
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)[0]
     assert rep["bus_load"] == json.loads(json.dumps(res.bus_load))
-    text = subprocess.run([sys.executable, "-m", "mwov_hil", "analyze", str(res.path)], capture_output=True, text=True,
-                          cwd=ROOT, timeout=120).stdout
+    text = cli("analyze", str(res.path), cwd=ROOT).stdout
     assert "bus load" in text and "pred nominal" in text
     out = tmp_path / "r.html"
-    r = subprocess.run([sys.executable, "-m", "mwov_hil", "report", str(res.path), "-o", str(out)], capture_output=True,
-                       text=True, cwd=ROOT, timeout=300)
+    r = cli("report", str(res.path), "-o", str(out), cwd=ROOT)
     assert r.returncode == 0, r.stderr
     html = out.read_text()
     assert "Bus load: measured against predicted" in html and "bus load per second" in html

@@ -1,5 +1,6 @@
 """`mwov-hil import CAPTURE -o RUN.mcap`: candump -L, asc, blf and trc captures become run logs; every
-bit of a frame survives log -> export -> import -> export."""
+bit of a frame survives log -> export -> import -> export. The round trip runs the real `python -m mwov_hil`
+processes; the other cases call the same entry point in this process (tests/inproc.py)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import sys
 
 import can
 import pytest
+from inproc import cli
 
 from mwov_hil.analysis.export import can_records
 from mwov_hil.log.mcap_read import read_metadata, read_summary, read_topics
@@ -53,7 +55,7 @@ def test_python_can_formats_import_with_their_flags(tmp_path, suffix):
         for m in sent:
             w.on_message_received(m)
     out = tmp_path / "imp.mcap"
-    p = sh("import", str(cap), "-o", str(out))
+    p = cli("import", str(cap), "-o", str(out))
     assert p.returncode == 0, p.stderr
     recs = [r for _, r in can_records(out)]
     assert [(r.id, r.extended, r.remote, r.fd, r.brs, r.data, r.dlc) for r in recs] == \
@@ -73,7 +75,7 @@ def test_a_dbc_decodes_signals_and_unknown_ids_are_counted(tmp_path):
     cap.write_text(f"(1700000000.000000) can0 {known.frame_id:03X}#{data.hex().upper()}\n"
                    "(1700000000.000100) can0 7AB#0102\n(1700000000.000200) can0 7AB#0304\n")
     out = tmp_path / "imp.mcap"
-    p = sh("import", str(cap), "-o", str(out), "--drives", "native")
+    p = cli("import", str(cap), "-o", str(out), "--drives", "native")
     assert p.returncode == 0, p.stderr
     assert "decoded 1 with mwov.dbc; 2 not decoded, by ID: 0x7AB (2)" in p.stderr
     sig = read_topics(out, ["/signals"])["/signals"]
@@ -86,14 +88,14 @@ def test_a_dbc_decodes_signals_and_unknown_ids_are_counted(tmp_path):
 def test_bad_captures_are_one_line_and_exit_2(tmp_path):
     bad = tmp_path / "bad.log"
     bad.write_text("(1.0) can0 123#00\nthis is not candump\n")
-    p = sh("import", str(bad), "-o", str(tmp_path / "x.mcap"))
+    p = cli("import", str(bad), "-o", str(tmp_path / "x.mcap"))
     assert p.returncode == 2 and "bad.log:2:" in p.stderr and len(p.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "x.mcap").exists()  # nothing half-written
     other = tmp_path / "x.pcap"
     other.write_bytes(b"\x00")
-    p = sh("import", str(other), "-o", str(tmp_path / "y.mcap"))
+    p = cli("import", str(other), "-o", str(tmp_path / "y.mcap"))
     assert p.returncode == 2 and "unknown capture format" in p.stderr
-    p = sh("import", str(bad), "-o", str(tmp_path / "z.mcap"), "--drives", "dji-c620")
+    p = cli("import", str(bad), "-o", str(tmp_path / "z.mcap"), "--drives", "dji-c620")
     assert p.returncode == 2 and "--dbc" in p.stderr
 
 
@@ -111,7 +113,7 @@ def test_an_odrive_capture_decodes_with_the_shipped_official_dbc(tmp_path):
     log = next(tmp_path.glob("*.mcap"))
     cap, imp = tmp_path / "od.log", tmp_path / "imp.mcap"
     assert sh("export", str(log), "--candump", str(cap), "--direction").returncode == 0
-    p = sh("import", str(cap), "-o", str(imp), "--drives", "odrive")
+    p = cli("import", str(cap), "-o", str(imp), "--drives", "odrive")
     assert p.returncode == 0, p.stderr
     assert "with odrive-cansimple.dbc" in p.stderr
     names: dict[str, int] = {}

@@ -1,10 +1,14 @@
-"""`mwov-hil sim` end to end, through the real console script."""
+"""`mwov-hil sim` end to end: the table and figures through the real console script (a `python -m
+mwov_hil` process); the JSON and the bad-input answers through the same entry point in this process
+(tests/inproc.py: exit code, stdout and stderr as a subprocess gives them, without an interpreter's
+start-up each; test_bad_input keeps one true subprocess per command and class)."""
 
 import json
 import subprocess
 import sys
 
 import pytest
+from inproc import cli
 
 EXE = [sys.executable, "-m", "mwov_hil"]
 
@@ -14,7 +18,7 @@ def sh(*args, **kw):
 
 
 def test_sim_json_has_the_documented_keys_and_values():
-    p = sh(
+    p = cli(
         "sim",
         "--scenario",
         "case2",
@@ -75,7 +79,7 @@ def test_sim_table_and_plots(tmp_path):
     ],
 )
 def test_sim_bad_input_is_one_line_and_exit_2(args, match):
-    p = sh("sim", *args)
+    p = cli("sim", *args)
     assert p.returncode == 2
     assert match in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1, p.stderr
@@ -84,5 +88,5 @@ def test_sim_bad_input_is_one_line_and_exit_2(args, match):
 def test_sim_bad_toml_exit_2(tmp_path):
     f = tmp_path / "bad.toml"
     f.write_text("rate_hz = [")
-    p = sh("sim", "--scenario", str(f))
+    p = cli("sim", "--scenario", str(f))
     assert p.returncode == 2 and "not valid TOML" in p.stderr and len(p.stderr.strip().splitlines()) == 1

@@ -1,6 +1,8 @@
 """Readers check a channel's schema name and encodings before they decode: an MCAP written by another
 tool under our topic names is named channel by channel and skipped, never an internal error
-(analyze, view, replay, export, report, recover, and analyze after recover)."""
+(analyze, view, replay, export, report, recover, and analyze after recover). `view` runs as a real
+`python -m mwov_hil` process (the Rerun SDK's recording is per process); the other commands read files only
+and call the same entry point in this process (tests/inproc.py: no interpreter start-up per call)."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from inproc import cli
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -19,6 +22,8 @@ PY = sys.executable
 
 
 def sh(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
+    if args[0] != "view":
+        return cli(*args, cwd=cwd)
     return subprocess.run([PY, "-m", "mwov_hil", *args], capture_output=True, text=True, timeout=300, cwd=cwd)
 
 

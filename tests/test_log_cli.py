@@ -1,12 +1,11 @@
 """analyze / view / recover / export: outputs, candump round trip, and one-line errors with exit 2."""
 
 import re
-import subprocess
-import sys
 
 import can
 import numpy as np
 import pytest
+from inproc import cli
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
@@ -46,8 +45,8 @@ def files(tmp_path_factory):
 
 def test_candump_export_round_trips_through_python_can(files, tmp_path):
     out = tmp_path / "frames.log"
-    p = subprocess.run([sys.executable, "-m", "mwov_hil", "export", "--candump", str(out), "--channel", "vcan3",
-                        str(files["a"])], capture_output=True, text=True, timeout=60)
+    # export's entry point in this process (tests/inproc.py); test_capture_import runs it as a real process
+    p = cli("export", "--candump", str(out), "--channel", "vcan3", str(files["a"]))
     assert p.returncode == 0, p.stderr
     lines = out.read_text().splitlines()
     assert all(re.fullmatch(r"\(\d{10}\.\d{6}\) vcan3 ([0-9A-F]{3}|[0-9A-F]{8})#([0-9A-F]{2})*", ln) for ln in lines)
@@ -63,8 +62,7 @@ def test_candump_export_round_trips_through_python_can(files, tmp_path):
     assert [m.timestamp for m in back] == sorted(m.timestamp for m in back)  # log-time order
     assert any(m.is_extended_id and m.arbitration_id == 0x1ABCDE01 and m.dlc == 0 for m in back)
     # with direction markers python-can also gets is_rx right
-    p = subprocess.run([sys.executable, "-m", "mwov_hil", "export", "--candump", str(out), "--direction",
-                        str(files["a"])], capture_output=True, text=True, timeout=60)
+    p = cli("export", "--candump", str(out), "--direction", str(files["a"]))
     back = list(can.LogReader(str(out)))
     assert sum(not m.is_rx for m in back) == 401 and sum(m.is_rx for m in back) == 1600
 

@@ -113,12 +113,14 @@ def test_sim_json_metrics_equal_metrics_from_its_mcap(tmp_path):
 
 
 def test_sim_no_log_and_env_dir(tmp_path):
-    env = {**os.environ, "MWOV_HIL_LOG_DIR": str(tmp_path / "from-env")}
-    p = subprocess.run(EXE + ["sim", "-C", "smc", "--duration", "0.5", "--no-log"], capture_output=True, text=True,
-                       timeout=120, env=env, cwd=tmp_path)
+    """$MWOV_HIL_LOG_DIR and --no-log, through sim's entry point in this process (tests/inproc.py; the test
+    above runs `sim` as a real process)."""
+    from inproc import run_inprocess
+
+    env = {"MWOV_HIL_LOG_DIR": str(tmp_path / "from-env")}
+    p = run_inprocess(["mwov_hil", "sim", "-C", "smc", "--duration", "0.5", "--no-log"], tmp_path, env=env)
     assert p.returncode == 0 and "log:" not in p.stderr and not any(tmp_path.iterdir())
-    p = subprocess.run(EXE + ["sim", "-C", "smc", "--duration", "0.5"], capture_output=True, text=True, timeout=120,
-                       env=env, cwd=tmp_path)
+    p = run_inprocess(["mwov_hil", "sim", "-C", "smc", "--duration", "0.5"], tmp_path, env=env)
     assert p.returncode == 0 and len(list((tmp_path / "from-env").glob("*_case1_smc.mcap"))) == 1
 
 

@@ -188,12 +188,18 @@ def test_buses_in_the_robot_file():
             robot_from_mapping({"vehicle": veh, "buses": buses}, "r.toml")
 
 
-def _run_cli(args, tmp_path, timeout=300):
+def _run_cli(args, tmp_path, timeout=300, here=False):
+    """`python -m mwov_hil run ARGS` as a real process, or (here=True: bad flags, refused before any bus or
+    child starts) through the same entry point in this process (tests/inproc.py)."""
     import os
     import subprocess
     import tempfile
 
+    from inproc import run_inprocess
+
     with tempfile.TemporaryDirectory(prefix="can-") as can_dir:  # a short path: AF_UNIX (conftest's can_dir)
+        if here:
+            return run_inprocess(["mwov_hil", "run", *args], tmp_path, env={"MWOV_CAN_DIR": can_dir})
         env = dict(os.environ, MWOV_CAN_DIR=can_dir)
         return subprocess.run([sys.executable, "-m", "mwov_hil", "run", *args], capture_output=True, text=True,
                               timeout=timeout, env=env, cwd=tmp_path)
@@ -227,7 +233,7 @@ def test_run_on_two_embedded_buses_in_lockstep(tmp_path):
     (["-i", "virtual", "-c", "a", "-c", "b", "--drives", "odrive"], "in-process emulator"),
 ])
 def test_bad_bus_flags_are_one_line_and_exit_2(args, msg, tmp_path):
-    p = _run_cli([*args, "--duration", "1", "--no-log"], tmp_path, timeout=120)
+    p = _run_cli([*args, "--duration", "1", "--no-log"], tmp_path, here=True)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and msg in lines[0], lines

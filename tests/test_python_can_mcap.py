@@ -14,6 +14,7 @@ from pathlib import Path
 
 import can
 import pytest
+from inproc import cli
 
 from mwov_hil.log.python_can_io import McapReader, McapWriter
 
@@ -53,7 +54,7 @@ def test_python_can_finds_the_plugin_and_keeps_every_bit(tmp_path):
     got = list(r)
     assert len(got) == 5 and all(same(a, b) for a, b in zip(kinds(), got))
     # and the file is a run log's CAN channels: mwov-hil's export reads it
-    e = subprocess.run([PY, "-m", "mwov_hil", "export", str(p), "--candump", "-"], capture_output=True, text=True)
+    e = cli("export", str(p), "--candump", "-")  # its entry point in this process (tests/inproc.py)
     assert e.returncode == 0 and [x.split()[1:] for x in e.stdout.splitlines()] == [
         ["can0", "123#DEAD"], ["can0", "1ABCDE01#01"], ["can1", "001#R8"],
         ["can1", "055##3" + bytes(range(64)).hex().upper()], ["can0", "20000004#0000000000000000"]]
@@ -74,8 +75,10 @@ def test_logconvert_to_and_from_mcap(tmp_path):
 
 
 def test_a_run_log_reads_as_python_can_messages(tmp_path):
-    p = subprocess.run([PY, "-m", "mwov_hil", "run", "-i", "virtual", "--lockstep", "--drives", "odrive", "--duration",
-                        "0.3", "-q", "--log-dir", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    # `run` through its entry point in this process (tests/inproc.py: the virtual bus and the emulator are
+    # in-process either way); the live test below runs it as a real process
+    p = cli("run", "-i", "virtual", "--lockstep", "--drives", "odrive", "--duration", "0.3", "-q", "--log-dir",
+            str(tmp_path))
     assert p.returncode == 0, p.stderr
     log = next(tmp_path.glob("*.mcap"))
     from mwov_hil.log.mcap_read import read_summary, topic_counts

@@ -55,9 +55,9 @@ def test_report_of_two_runs_is_self_contained_and_complete(tmp_path):
 
 
 def test_report_bad_input_is_one_line_exit_2(tmp_path):
-    p = subprocess.run(EXE + ["report", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "r.html")],
-                       capture_output=True, text=True, timeout=60)
+    from inproc import cli  # report's entry point in this process (the test above runs the real process)
+
+    p = cli("report", str(tmp_path / "missing.mcap"), "-o", str(tmp_path / "r.html"))
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "no such file" in p.stderr
-    p = subprocess.run(EXE + ["report", str(tmp_path / "x.mcap"), "-o", str(tmp_path / "nodir" / "r.html")],
-                       capture_output=True, text=True, timeout=60)
+    p = cli("report", str(tmp_path / "x.mcap"), "-o", str(tmp_path / "nodir" / "r.html"))
     assert p.returncode == 2 and "no such directory" in p.stderr

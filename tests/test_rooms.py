@@ -12,6 +12,7 @@ only, and no room the 1 kHz loop (runtime) can reach imports analysis.
 from __future__ import annotations
 
 import ast
+import functools
 import subprocess
 import sys
 from pathlib import Path
@@ -160,6 +161,7 @@ def room_of(module: str) -> str | None:
     return None
 
 
+@functools.cache  # read once per process: six tests walk the same ~270 files (the callers only read it)
 def edges() -> dict[str, dict[str, list[str]]]:
     """room -> imported room -> [file: module] (every import statement, lazy ones too)."""
     out: dict[str, dict[str, list[str]]] = {}
