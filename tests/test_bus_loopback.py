@@ -8,6 +8,7 @@ private temporary base directory, and sends real frames between them; tool tests
 from __future__ import annotations
 
 import os
+import select
 import shutil
 import signal
 import stat
@@ -24,7 +25,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mwov_hil.bus.loopback import CAN_MTU, CANFD_MTU, HEADER, LoopbackBus, pack_classic, pack_frame, unpack_frame
+from mwov_hil.bus.loopback import (
+    CAN_MTU,
+    CANFD_MTU,
+    HEADER,
+    QUIET_AFTER,
+    LoopbackBus,
+    pack_classic,
+    pack_frame,
+    unpack_frame,
+)
 
 PY = sys.executable
 
@@ -316,6 +326,69 @@ def test_a_waiting_receive_drains_the_doorbells_only_after_it_woke(bus_factory):
     # the stale doorbell wakes the select once and is drained; the wait goes on to its timeout (one more
     # look): a spinning wait would drain thousands of times in 0.2 s
     assert drains[0] == 4
+
+
+def _doorbell_pending(b: can.BusABC) -> bool:
+    return bool(select.select([b._sock], [], [], 0)[0])
+
+
+def test_a_member_that_only_polls_is_not_rung_until_it_waits_again(bus_factory):
+    """A real-time loop reads at its own ticks (recv(0)): after QUIET_AFTER such polls its row is marked
+    quiet and senders stop ringing its doorbell (a sendto nobody waits for, and two recv syscalls to drain
+    it, every batch on each side). Every frame still arrives; a wait clears the mark first and is rung."""
+    a, b = bus_factory(), bus_factory()
+    rung: list[list[int]] = []
+    real = a._ring_doorbells
+
+    def recording(peers):
+        rung.append([row for row, _ in peers])
+        real(peers)
+
+    a._ring_doorbells = recording
+    assert b.recv(0.0) is None  # (b reads from now on)
+    for _ in range(QUIET_AFTER):
+        assert b.recv(0.0) is None
+    a.send(msg(0x123))
+    a.send_batch([msg(0x124), msg(0x125)])
+    assert rung == [[], []]  # b was not rung...
+    assert not _doorbell_pending(b)
+    assert [m.arbitration_id for m in b.recv_batch(0.0)] == [0x123, 0x124, 0x125]  # ...and missed nothing
+    got: list = []
+    t = threading.Thread(target=lambda: got.append(b.recv(30.0)))
+    t.start()
+    try:
+        while b._quiet:  # the wait clears the mark before it looks at the ring
+            time.sleep(0.001)
+        a.send(msg(0x126))
+    finally:
+        t.join()
+    assert got[0] is not None and got[0].arbitration_id == 0x126
+    assert rung[-1] == [b._row]  # a waiting member is rung
+
+
+def test_a_member_that_handed_out_fileno_is_always_rung(bus_factory):
+    a, b = bus_factory(), bus_factory()
+    b.fileno()  # a Notifier selects on it without calling recv first
+    for _ in range(QUIET_AFTER + 2):
+        assert b.recv(0.0) is None
+    a.send(msg(0x123))
+    assert _doorbell_pending(b)
+    assert b.recv(0.0).arbitration_id == 0x123
+
+
+def test_a_member_of_an_older_version_that_rings_everyone_costs_a_quiet_member_nothing(bus_factory):
+    """An older member ignores the quiet mark and rings: the quiet member's doorbells pile up unread while it
+    polls (the queue's limit only makes the sender skip them), and its next wait drains them once."""
+    a, b = bus_factory(), bus_factory()
+    for _ in range(QUIET_AFTER + 1):
+        b.recv(0.0)
+    a._to_ring = lambda: list(a._peers.items())  # the older sender
+    for i in range(50):
+        a.send(msg(0x100 + i))
+        assert b.recv(0.0).arbitration_id == 0x100 + i
+    assert _doorbell_pending(b)
+    assert b.recv(0.05) is None  # one spurious wake, drained, then the timeout
+    assert not _doorbell_pending(b)
 
 
 @settings(max_examples=300, deadline=None)

@@ -22,6 +22,14 @@ Design: a wire, not a mesh
     FD or not) and a Unix datagram socket bound in the channel directory. The socket is only a
     doorbell: after a frame, the sender sends one byte to every other member so a waiting `recv` (or
     `select` on `fileno()`) wakes. A full doorbell queue means a wake-up is already pending.
+  * A member that only polls (`recv(0)`, three times in a row: a real-time loop that reads at its own
+    ticks) is marked quiet in its row and is not rung: the doorbell would wake nobody, and its send
+    and its drain were three syscalls per batch on each side. Before it waits again (`recv` with a
+    timeout) it clears the mark and takes the readers' lock once: a sender publishes its frame and
+    reads the marks under the writers' lock, so either the sender sees the mark cleared and rings, or
+    the reader sees the frame before it selects. A member that hands out `fileno()` (a Notifier
+    selects on it without calling us first) is never quiet. Members of an older version ignore the mark
+    and ring everyone, which only costs the quiet member a spurious wake-up.
   * A reader that falls behind loses the oldest frames and is told: when it is more than `backlog`
     frames behind (at most RING_SLOTS - 1), its next read skips ahead to the newest `backlog` frames and
     adds the frames skipped to its own `rx_dropped` counter, as SocketCAN reports a socket's overflows
@@ -97,6 +105,11 @@ _SLOTS_AT = _MEMBERS_AT + MAX_MEMBERS * _MEMBER.size
 RING_BYTES = _SLOTS_AT + RING_SLOTS * _SLOT.size
 _U64 = struct.Struct("<Q")
 _F_FD = 1
+_F_READING = 2
+_F_QUIET = 8  # polls at its own ticks: do not ring its doorbell (see the module docstring)
+_FLAGS_AT = 20  # the flags word in a member row (a u32: one aligned store through a memoryview)
+#: zero-timeout receives in a row after which a member stops being rung
+QUIET_AFTER = 3
 #: options python-can hands every interface (its config file, `can.Bus` callers, the back2back suite)
 #: that mean nothing on a software bus: accepted and ignored
 IGNORED_OPTIONS = frozenset({"bitrate", "data_bitrate", "timing", "single_handle", "app_name", "serial",
@@ -285,6 +298,10 @@ class LoopbackBus(BusABC):
         self._filled = False  # the first _fill skips what was sent before we began (see there)
         self._gen = -1
         self._peers: dict[int, tuple[int, socket.socket]] = {}  # member row -> (its token, our socket to it)
+        self._quiet = False  # our row says: do not ring us (we only poll)
+        self._pinned = False  # fileno() was handed out: always rung
+        self._zero_polls = 0
+        self._words: memoryview | None = None  # the map as u32 words (the flags: atomic stores and loads)
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self._wfd = self._rfd = -1
         try:
@@ -335,6 +352,7 @@ class LoopbackBus(BusABC):
             raise CanInitializationError(f"loopback bus: {ring} is {st.st_size} bytes, not a ring of this version "
                                          f"({RING_BYTES}); a member of another mwov-hil version holds the channel?")
         self._mm = mm = mmap.mmap(self._wfd, RING_BYTES)
+        self._words = memoryview(mm).cast("I")
         if fresh:
             _RING_HEAD.pack_into(mm, 0, RING_MAGIC, RING_VERSION, RING_SLOTS, _SLOT.size, MAX_MEMBERS, 0, 0, 0)
         else:
@@ -397,7 +415,7 @@ class LoopbackBus(BusABC):
             if i == self._row:
                 continue
             pid, token, _seq, _lag, flags = _MEMBER.unpack_from(mm, _MEMBERS_AT + i * _MEMBER.size)
-            if pid == 0 or not flags & 2:
+            if pid == 0 or not flags & _F_READING:
                 continue
             old = self._peers.pop(i, None)
             if old is not None and old[0] == token:
@@ -468,7 +486,7 @@ class LoopbackBus(BusABC):
                         self._append(seq, (frame,))
                         written = True
                     self._refresh_peers()
-                    peers = list(self._peers.items())
+                    peers = self._to_ring()
                 finally:
                     fcntl.flock(wfd, fcntl.LOCK_UN)
                 if written:
@@ -509,7 +527,7 @@ class LoopbackBus(BusABC):
             try:
                 self._append(_U64.unpack_from(mm, _SEQ_AT)[0], frames)
                 self._refresh_peers()
-                peers = list(self._peers.items())
+                peers = self._to_ring()
             finally:
                 fcntl.flock(wfd, fcntl.LOCK_UN)
             self._ring_doorbells(peers)
@@ -523,6 +541,30 @@ class LoopbackBus(BusABC):
             slot(mm, _SLOTS_AT + (seq % RING_SLOTS) * _SLOT.size, seq + 1, clock(), token, len(frame), frame)
             seq += 1
         _U64.pack_into(mm, _SEQ_AT, seq)
+
+    def _to_ring(self) -> list[tuple[int, tuple[int, socket.socket]]]:
+        """The peers to ring for a frame just published: every reader not marked quiet (read under the writers'
+        lock, after the new sequence: see the module docstring for why no wake-up is lost)."""
+        w = self._words
+        assert w is not None
+        at = (_MEMBERS_AT + _FLAGS_AT) >> 2
+        step = _MEMBER.size >> 2
+        return [p for p in self._peers.items() if not w[at + p[0] * step] & _F_QUIET]
+
+    def _set_quiet(self, quiet: bool) -> None:
+        """Mark our row quiet (senders stop ringing us) or not. Clearing it is followed by the readers' lock: a
+        frame published before it is seen by the look at the ring that follows, one published after it rings."""
+        w = self._words
+        assert w is not None
+        i = (_MEMBERS_AT + self._row * _MEMBER.size + _FLAGS_AT) >> 2
+        if quiet:
+            w[i] = w[i] | _F_QUIET
+            self._quiet = True
+            return
+        w[i] = w[i] & ~_F_QUIET
+        self._quiet = False
+        fcntl.flock(self._rfd, fcntl.LOCK_SH)
+        fcntl.flock(self._rfd, fcntl.LOCK_UN)
 
     def _ring_doorbells(self, peers: list[tuple[int, tuple[int, socket.socket]]]) -> None:
         """Wake whoever waits in recv/select (under the send lock, after the ring's lock is released)."""
@@ -658,7 +700,8 @@ class LoopbackBus(BusABC):
         if msg is None:
             if not woken and self._filled and _U64.unpack_from(self._mm, _SEQ_AT)[0] == self._read_seq:
                 return None
-            self._drain_doorbells()  # first: a doorbell rung after this is for a frame the ring now holds
+            if not self._quiet:  # (nobody rings a quiet member; a stale doorbell is drained after its next wake)
+                self._drain_doorbells()  # first: a doorbell rung after this is for a frame the ring now holds
             self._fill()
             msg = self._next()
         return msg
@@ -667,6 +710,15 @@ class LoopbackBus(BusABC):
         if self._is_shutdown:
             raise CanOperationError("loopback bus is shut down")
         with self._recv_lock:
+            if timeout == 0:
+                if not self._quiet and not self._pinned and self._reading:
+                    self._zero_polls += 1
+                    if self._zero_polls >= QUIET_AFTER:
+                        self._set_quiet(True)
+            else:
+                self._zero_polls = 0
+                if self._quiet:
+                    self._set_quiet(False)  # (before the look at the ring: see there)
             # (timeout 0: drain as before; whoever selects on fileno() (python-can's Notifier) relies on it)
             msg = self._take(woken=timeout == 0)
             if msg is not None or timeout == 0:
@@ -703,8 +755,12 @@ class LoopbackBus(BusABC):
 
     def fileno(self) -> int:
         # whoever asks waits on it (select, asyncio's add_reader in python-can's Notifier) before any
-        # recv: from now on senders ring our doorbell, as our first recv would have them do
+        # recv: from now on senders ring our doorbell, as our first recv would have them do, and never stop
         self._start_reading()
+        with self._recv_lock:
+            self._pinned = True
+            if self._quiet:
+                self._set_quiet(False)
         return self._sock.fileno()
 
     @property
@@ -763,6 +819,10 @@ class LoopbackBus(BusABC):
         for _t, s in getattr(self, "_peers", {}).values():
             s.close()
         self._peers = {}
+        words = getattr(self, "_words", None)
+        if words is not None:
+            words.release()  # (an exported buffer would keep the map open)
+            self._words = None
         mm = getattr(self, "_mm", None)
         if mm is not None:
             try:
