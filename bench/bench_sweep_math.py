@@ -249,16 +249,25 @@ def worst_difference(exact_dir: Path, fast_dir: Path) -> tuple[float, str, int]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--old-python", default=None, help="an interpreter importing the code to compare with (exact only)")
+    ap.add_argument("--older-python", default=None,
+                    help="a second, older interpreter to compare with (exact only; its column is 'older')")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--chunk", type=int, default=128, help="runs per chunk (the spec default)")
     ap.add_argument("--repeat", type=int, default=1, help="rounds of the whole table (medians over them)")
     ap.add_argument("--durations", type=float, nargs=3, default=(30.0, 30.0, 3.0), metavar=("D200", "D1000", "D10000"),
                     help="run length of each row in s (default 30 30 3: the 10,000-run row ends within minutes)")
     ap.add_argument("--quick", action="store_true", help="20 / 100 / 400 runs of 3 s: a smoke run")
+    ap.add_argument("--rows", type=int, nargs="+", default=None, metavar="RUNS",
+                    help="only these rows of the table (of 200 1000 10000), e.g. --rows 1000")
+    ap.add_argument("--maths", nargs="+", default=("exact", "fast"), choices=("exact", "fast"),
+                    help="the new tree's arithmetics to time (default both)")
+    ap.add_argument("--no-extras", action="store_true", help="the table only (no per-chunk overhead, no fixed cost)")
     a = ap.parse_args()
     from mwov_hil.control.batch.jit import NUMBA_VERSION
 
     sizes = [(20, 3.0), (100, 3.0), (400, 1.0)] if a.quick else list(zip((200, 1000, 10_000), a.durations))
+    if a.rows:
+        sizes = [(n, d) for n, d in sizes if n in a.rows] or sizes
     print(
         f"machine: {platform.machine()}, {os.cpu_count()} CPUs, Python {platform.python_version()}, numba "
         f"{NUMBA_VERSION or 'absent'}"
@@ -267,9 +276,9 @@ def main() -> None:
         f"controller {CTL}, case 2 under the study's uncertainty; {a.workers} workers, chunk {a.chunk}; "
         f"load before: {load()}"
     )
-    variants = ([("old exact", None, a.old_python)] if a.old_python else []) + [
-        ("exact", "exact", None),
-        ("fast", "fast", None),
+    variants = ([("older", None, a.older_python)] if a.older_python else []) + (
+        [("old exact", None, a.old_python)] if a.old_python else []) + [
+        (m, m, None) for m in ("exact", "fast") if m in a.maths
     ]
     res: dict[tuple[str, int], list[dict[str, Any]]] = {}
     dirs: dict[tuple[str, int], Path] = {}
@@ -293,8 +302,8 @@ def main() -> None:
                         file=sys.stderr,
                         flush=True,
                     )
-            if rnd == 0:
-                mid = sizes[1][0]
+            if rnd == 0 and {"exact", "fast"} <= set(a.maths):
+                mid = sizes[min(1, len(sizes) - 1)][0]
                 tol = worst_difference(dirs[("exact", mid)], dirs[("fast", mid)])
         print(
             f"\nWhole command, runs of 30 s per minute (median of {a.repeat} round(s); wall, then CPU of "
@@ -309,15 +318,22 @@ def main() -> None:
                 c = statistics.median(r["cpu_s"] for r in res[(name, n)])
                 rates[name] = per_min(n, d, w)
                 cells.append(f"{rates[name]:7.0f}/min {w:6.1f}s {c:5.0f}c")
-            line = f"{n:7d} {d:6g} " + " ".join(f"{x:>22s}" for x in cells) + f" {rates['fast'] / rates['exact']:10.2f}"
-            if a.old_python:
+            ratio = rates["fast"] / rates["exact"] if len(a.maths) == 2 else math.nan
+            line = f"{n:7d} {d:6g} " + " ".join(f"{x:>22s}" for x in cells) + f" {ratio:10.2f}"
+            if a.old_python and "exact" in a.maths:
                 line += f" {rates['exact'] / rates['old exact']:10.2f}"
             print(line)
         print("  (targets, 1,000 runs of 30 s, whole command: exact >= 3,000/min, fast >= 6,000/min)")
+        if len(a.maths) < 2:
+            print(f"\nload after: {load()}")
+            return
         worst, where, nrun = tol
         print(f"\nTolerance: largest relative metric difference fast vs exact over {nrun} runs: {worst:.3g}"
               f" (stated: 1e-06){'; at ' + where if where else ''}")
-    cd = sizes[1][1]
+    if a.no_extras:
+        print(f"\nload after: {load()}")
+        return
+    cd = sizes[min(1, len(sizes) - 1)][1]
     print(f"\nPer-chunk overhead: one chunk of {a.chunk} runs of {cd:g} s in one process (CPU s):")
     for m in ("exact", "fast"):
         t = chunk_overhead(a.chunk, cd, a.chunk, m)

@@ -25,6 +25,34 @@ def _plt() -> Any:
     return plt
 
 
+# Why the figures lay themselves out by hand: tight_layout draws the whole figure once to measure
+# its texts before savefig draws it again, and a log axis's default labels are mathtext ("$10^{-3}$",
+# parsed per label) with labelled minor ticks. Fixed margins in inches, plain labels on the decades
+# and one shared RMSE axis per row of panels draw the same information at under half the CPU
+# (bench/bench_sweep_math.py prints the plots' share of a command).
+
+
+def _log_plain(axis: Any) -> None:
+    """A log axis labelled in plain text (0.001, 0.02), no mathtext; within a decade or two its
+    minor ticks are labelled too (as matplotlib's default does), so a narrow range still reads."""
+    from matplotlib.ticker import LogFormatter
+
+    class Plain(LogFormatter):
+        def _num_to_string(self, x: float, vmin: float, vmax: float) -> str:
+            return f"{x:.2g}"
+
+    axis.set_major_formatter(Plain(labelOnlyBase=False))
+    axis.set_minor_formatter(Plain(labelOnlyBase=False, minor_thresholds=(1.0, 0.4)))
+
+
+def _margins(fig: Any, left: float, right: float, bottom: float, top: float, wspace: float = 0.0,
+             hspace: float = 0.0) -> None:
+    """subplots_adjust with the margins in inches (what tight_layout would find, without a draw)."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1.0 - right / w, bottom=bottom / h, top=1.0 - top / h,
+                        wspace=wspace, hspace=hspace)
+
+
 def _arr(cols: dict[str, list[Any]], key: str) -> np.ndarray:
     return np.array([np.nan if v is None else v for v in cols[key]], dtype=float)
 
@@ -49,13 +77,14 @@ def plot_cdf(cols: dict[str, list[Any]], summary: list[dict[str, Any]], path: Pa
         ax.step(e[fin], y[fin], where="post", color=f"C{order.index(v) % 10}",
                 label=f"{v} ({int((~fin).sum())} div.)" if (~fin).any() else v)
     ax.set_xscale("log")
+    _log_plain(ax.xaxis)
     ax.set_xlabel("position RMSE after 2 s (m)")
     ax.set_ylabel("fraction of runs")
     ax.axhline(0.95, color="0.6", lw=0.8, ls="--")
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    _margins(fig, 0.75, 0.2, 0.6, 0.4)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
@@ -70,7 +99,7 @@ def plot_vs_params(cols: dict[str, list[Any]], spec: SweepSpec, path: Path, titl
     n = len(keys)
     ncol = min(3, n)
     nrow = math.ceil(n / ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.0 * ncol, 2.3 * nrow), squeeze=False)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.0 * ncol, 2.3 * nrow + 0.5), squeeze=False, sharey=True)
     ctl = np.array(cols["controller"], dtype=object)
     rmse = _arr(cols, "rmse_pos_m")
     div = np.array(cols["diverged"], dtype=bool)
@@ -103,17 +132,20 @@ def plot_vs_params(cols: dict[str, list[Any]], spec: SweepSpec, path: Path, titl
                         med.append(np.median(ys[m]))
                 ax.plot(mid, med, lw=1.4, color=color)
         ax.set_yscale("log")
+        _log_plain(ax.yaxis)
         ax.set_xlabel(key, fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(True, alpha=0.3)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
-    axes.flat[0].set_ylabel("RMSE (m)", fontsize=8)
+    for row in axes:
+        row[0].set_ylabel("RMSE (m)", fontsize=8)
     handles, labels = axes.flat[0].get_legend_handles_labels()
-    fig.suptitle(title + " (lines: binned medians)", fontsize=9, y=0.995)
-    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.965), ncol=len(names), fontsize=7,
-               markerscale=4, frameon=False)
-    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    h_in = fig.get_size_inches()[1]
+    fig.suptitle(title + " (lines: binned medians)", fontsize=9, y=1.0 - 0.05 / h_in, va="top")
+    fig.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 1.0 - 0.25 / h_in), ncol=len(names),
+               fontsize=7, markerscale=4, frameon=False)
+    _margins(fig, 0.8, 0.15, 0.45, 0.7, wspace=0.08, hspace=0.45)
     fig.savefig(path, dpi=DPI)
     plt.close(fig)
     return path
