@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 import pytest
@@ -145,8 +146,6 @@ def test_nan_torques_never_reach_the_drivers(kind):
         d = node.drive
         d.write([math.nan, 1.0, math.inf, -math.inf])
         if rig.emu is not None:
-            import time
-
             time.sleep(0.05)
             t = rig.produced_torques()
             assert all(math.isfinite(x) for x in t) and t[0] == 0.0
@@ -163,7 +162,14 @@ def _fault_run(kind: str, faults: dict, fake_opts: dict, duration_s: float = 2.0
         if rig.emu is None:
             return res, None, node
         assert rig.produced_torques() == [0.0] * 4
-        dt = rig.emu.fault_to_zero_s(rig.emu.fault_log[0][0]) if rig.emu.fault_log else None
+        # the twin notes "zero since" at its next plant period, which may come just after the run's
+        # last frame: give it a few periods (it was read once too early here: None, a flake)
+        dt = None
+        for _ in range(100):
+            dt = rig.emu.fault_to_zero_s(rig.emu.fault_log[0][0]) if rig.emu.fault_log else None
+            if dt is not None or not rig.emu.fault_log:
+                break
+            time.sleep(0.005)
         return res, None if dt is None else dt * 1e3, node
 
 
