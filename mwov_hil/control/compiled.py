@@ -295,8 +295,14 @@ class CompiledInner(InnerController):
         self._out = self.io[IO_U:IO_U + 12]
         self._from(scalar, self._st)
         self._cycle, _ = _cycle_fn(kernel.step)
+        from mwov_hil.control.wnorm import COMPILED
+
+        #: |W| for the cycle row: the compiled twin of the kernel's Python w_norm where there is one (wnorm.py)
+        self._w_norm_fn = COMPILED.get(kernel.w_norm, kernel.w_norm)
         if eager:
             self.run(self._cycle, self._buf.copy())  # compile (or load) now, not in the first 1 ms cycle
+            if self._w_norm_fn is not None:
+                self._w_norm_fn(self._p, self._st)  # (the same: loaded, or compiled once, before the run)
         self._active = False
         self._frozen = False
         self.s = list(scalar.s)
@@ -345,7 +351,7 @@ class CompiledInner(InnerController):
     def w_norm(self) -> float:
         if self._frozen:
             return self.scalar.w_norm
-        wn = self._kernel.w_norm
+        wn = self._w_norm_fn
         return 0.0 if wn is None else float(wn(self._p, self._st))
 
     @property
