@@ -75,10 +75,8 @@ def test_logconvert_to_and_from_mcap(tmp_path):
 
 
 def test_a_run_log_reads_as_python_can_messages(tmp_path):
-    # `run` through its entry point in this process (tests/inproc.py: the virtual bus and the emulator are
-    # in-process either way); the live test below runs it as a real process
-    p = cli("run", "-i", "virtual", "--lockstep", "--drives", "odrive", "--duration", "0.3", "-q", "--log-dir",
-            str(tmp_path))
+    p = subprocess.run([PY, "-m", "mwov_hil", "run", "-i", "virtual", "--lockstep", "--drives", "odrive", "--duration",
+                        "0.3", "-q", "--log-dir", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     log = next(tmp_path.glob("*.mcap"))
     from mwov_hil.log.mcap_read import read_summary, topic_counts
