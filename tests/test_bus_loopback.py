@@ -391,6 +391,33 @@ def test_a_member_of_an_older_version_that_rings_everyone_costs_a_quiet_member_n
     assert not _doorbell_pending(b)
 
 
+def test_a_drives_classic_frame_goes_out_without_a_message(bus_factory, monkeypatch):
+    """FrameIO.send on the loopback bus packs the classic frame directly (no can.Message built and unpacked
+    for the command every cycle): the same frame on the wire, the same log record, the same refusals."""
+    from mwov_hil.drives import io as drive_io
+
+    a, b = bus_factory(), bus_factory()
+    logged: list[tuple] = []
+    fio = drive_io.FrameIO(a, on_frame=lambda *rec: logged.append(rec[1:]))
+    b.recv(0.0)
+
+    def no_message(*args, **kw):
+        raise AssertionError("a can.Message was built for a classic frame")
+
+    monkeypatch.setattr(drive_io.can, "Message", no_message)
+    assert fio.send(0x100, bytes(range(8)))
+    assert fio.send(0x7FF, b"")
+    assert not fio.send(0x800, b"\x01")  # an 11-bit ID out of range: refused, counted, not raised
+    monkeypatch.undo()
+    got = b.recv_batch(0.5)
+    assert [(m.arbitration_id, bytes(m.data), m.dlc, m.is_extended_id, m.is_fd) for m in got] == [
+        (0x100, bytes(range(8)), 8, False, False), (0x7FF, b"", 0, False, False)]
+    assert logged == [(0x100, bytes(range(8)), True, None, 0, 8, "ch"), (0x7FF, b"", True, None, 0, 0, "ch")]
+    assert fio.send_errors == 1 and fio.frames_tx == 2
+    assert fio.send(0x12345, b"\x02", extended=True)  # a 29-bit frame goes the general way
+    assert b.recv(0.5).arbitration_id == 0x12345
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.integers(-5, 0x900), st.binary(max_size=12))
 def test_pack_classic_is_pack_frame_of_the_classic_message(can_id: int, data: bytes) -> None:

@@ -119,6 +119,9 @@ class FrameIO:
         self.fd, self.brs = fd, fd and brs
         self._tx_fd_flags = (F_FD if fd else 0) | (F_BRS if self.brs else 0)  # for the log of sent frames
         self._batch = getattr(bus, "recv_batch", None)  # a bus that can drain in one call (bus/)
+        # a bus that packs classic frames without a can.Message (the loopback bus): the same frame on the wire,
+        # without building and unpacking a Message for the command every cycle
+        self._classic = None if fd else getattr(bus, "send_classic_batch", None)
         self.frames_tx = 0
         self.frames_rx = 0
         self.send_errors = 0
@@ -138,8 +141,11 @@ class FrameIO:
 
     def send(self, can_id: int, data: bytes, extended: bool = False) -> bool:
         try:
-            self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended, is_fd=self.fd,
-                                      bitrate_switch=self.brs))
+            if self._classic is not None and not extended:
+                self._classic(((can_id, data),))
+            else:
+                self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended, is_fd=self.fd,
+                                          bitrate_switch=self.brs))
         except (can.CanError, OSError) as e:  # python-can's socketcand raises BrokenPipeError when the hub dies
             self.send_errors += 1
             if self.send_errors in (1, 10, 100, 1000):
