@@ -959,8 +959,15 @@ def test_the_hub_caps_its_error_replies_to_a_client_that_does_not_read():
         # (socket.timeout names the place, where the suite's 900 s timeout would only say "hung")
         s.settimeout(300)
         line = b"< garbage garbage garbage >\n"
-        for _ in range(10):  # 10 MB of bad messages, each answered with an error reply
-            s.sendall(line * ((1 << 20) // len(line)))
+        try:
+            for _ in range(10):  # 10 MB of bad messages, each answered with an error reply
+                s.sendall(line * ((1 << 20) // len(line)))
+        except TimeoutError:  # seen twice in a loaded lane (not alone): say what every thread was doing
+            import traceback
+
+            stacks = "\n".join(f"--- thread {tid}:\n" + "".join(traceback.format_stack(f))
+                               for tid, f in sys._current_frames().items())
+            pytest.fail(f"the hub stopped reading (stats {hub.stats.as_dict()}); threads:\n{stacks}")
         deadline = time.monotonic() + 60
         while hub.stats.bad_messages < 10 * ((1 << 20) // len(line)) and time.monotonic() < deadline:
             time.sleep(0.05)

@@ -153,11 +153,14 @@ def test_the_emulator_command_serves_repeated_channels(can_dir):
     p = subprocess.run(base + ["--duration", "0.3"], capture_output=True, text=True, timeout=60, env=env)
     assert p.returncode == 0, p.stderr
     assert "channel=left; interface=loopback, channel=right" in p.stdout
-    p = subprocess.run(base + ["--bus-of-wheel", "0,0,0,0", "--duration", "0.3"], capture_output=True, text=True,
-                       timeout=60, env=env)
+    # the refusals through the same entry point in this process (tests/inproc.py: they end before any bus opens)
+    from inproc import run_inprocess
+
+    args = ["plant_emulator", *base[3:]]
+    p = run_inprocess([*args, "--bus-of-wheel", "0,0,0,0", "--duration", "0.3"], can_dir, env={"MWOV_CAN_DIR": can_dir})
     assert p.returncode == 2 and p.stderr.strip().splitlines() == ["plant-emulator: error: bus 1 has no wheel on it"]
-    p = subprocess.run(base + ["-b", "1000000", "-b", "500000", "-b", "250000", "--duration", "0.3"],
-                       capture_output=True, text=True, timeout=60, env=env)
+    p = run_inprocess([*args, "-b", "1000000", "-b", "500000", "-b", "250000", "--duration", "0.3"], can_dir,
+                      env={"MWOV_CAN_DIR": can_dir})
     assert p.returncode == 2 and "--bitrate given 3 times for 2 buses" in p.stderr
 
 
