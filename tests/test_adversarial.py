@@ -468,9 +468,11 @@ def _here(argv: list[str], cwd: Path) -> subprocess.CompletedProcess:
                          unset=("DISPLAY", "WAYLAND_DISPLAY"))
 
 
-# A case that names a FIFO or a device runs as its own process: a command that opened one would block
-# (or read for ever), which the subprocess timeout turns into a failed case instead of a hung suite.
-# Every other case calls the entry point in this process (tests/inproc.py), as test_bad_input does.
+# A case that names a FIFO or a device runs in a process of its own: a command that opened one would block
+# (or read for ever), which that process's per-case alarm turns into a failed case instead of a hung suite.
+# They share one interpreter (tests/inproc_batch.py: the entry point called once per case, as here), not one
+# each. Every other case calls the entry point in this process (tests/inproc.py), as test_bad_input does,
+# which also keeps one true `python -m` subprocess per command.
 _OWN_PROCESS = ("{fifo_out}", "{toml_fifo}", "{toml_fifo_csv}", "{devnull}", "{toml_zero}")
 
 
@@ -478,15 +480,36 @@ def _own_process(argv: list[str]) -> bool:
     return any(k in a for a in argv for k in _OWN_PROCESS)
 
 
+def _in_one_process(cases: list, cwd: Path) -> dict[str, subprocess.CompletedProcess]:
+    """`cases` ([id, argv]) run one after another in one interpreter (tests/inproc_batch.py), ended in any case."""
+    import json
+
+    from inproc_batch import PER_CASE_S
+
+    p = subprocess.Popen([PY, str(Path(__file__).with_name("inproc_batch.py")), str(cwd)], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=cwd, env=ENV)
+    try:
+        stdout, stderr = p.communicate(json.dumps(cases), timeout=PER_CASE_S * len(cases) + 120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    out = {}
+    for line in stdout.splitlines():
+        cid, code, o, e = json.loads(line)
+        out[cid] = subprocess.CompletedProcess([cid], code, o, e)
+    for cid, argv in cases:  # a runner that died: each case it did not answer fails, saying so
+        out.setdefault(cid, subprocess.CompletedProcess(argv, None, "", f"not answered; the runner said: {stderr}"))
+    return out
+
+
 @pytest.fixture(scope="module")
 def results(files):
     subst = {k: str(v) for k, v in files.items()}
     work = files["dir"] / "cwd"
     work.mkdir()
-    with ThreadPoolExecutor(3) as pool:
-        futs = {cid: pool.submit(_run, [a.format(**subst) for a in argv], work, 30) for cid, argv, *_ in CASES
-                if _own_process(argv)}
-        out = {cid: fut.result() for cid, fut in futs.items()}
+    own = [[cid, [a.format(**subst) for a in argv]] for cid, argv, *_ in CASES if _own_process(argv)]
+    out = _in_one_process(own, work)
     for cid, argv, *_ in CASES:
         if cid not in out:
             out[cid] = run_inprocess([a.format(**subst) for a in argv], work,
