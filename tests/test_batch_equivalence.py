@@ -158,7 +158,8 @@ def _require_batched(controller: str) -> None:
 def _tiered(controllers) -> list:
     """The shipped default controller in the fast lane, on both backends; every other one (the plain SMC
     included) in the slow tier (`pytest -m slow`, in .ci/run): each costs tens of seconds of simulation
-    (the SMC's numpy batch: 54 s at load 15 in the fast lane)."""
+    (the SMC's numpy batch: 54 s at load 15 in the fast lane) and its engine 25-45 s of CPU to compile cold
+    (the plant, sensors and metrics are inlined in every engine: the SMC's 25.8 s, nnasmc-robust's 34.4 s)."""
     return [c if c in FAST_CONTROLLERS else pytest.param(c, marks=pytest.mark.slow) for c in controllers]
 
 
@@ -182,7 +183,7 @@ def test_compiled_batch_members_equal_single_runs(controller):
 
 
 @pytest.mark.skipif(not jit.HAVE_NUMBA, reason="numba is not installed (pip install -e '.[sweep]')")
-@pytest.mark.parametrize("controller", ["smc", "nnasmc-robust", "nnasmc-eso", "nnasmc-ripple"])
+@pytest.mark.parametrize("controller", _tiered(["smc", "nnasmc-robust", "nnasmc-eso", "nnasmc-ripple"]))
 def test_compiled_trajectory_is_the_single_run_bit_for_bit(controller):
     """Every logged state of every step (pose, estimate, wheel states, references, torques)."""
     from mwov_hil.scenarios.build import build_stack
@@ -198,8 +199,10 @@ def test_compiled_trajectory_is_the_single_run_bit_for_bit(controller):
     np.testing.assert_array_equal(trace[:n, :30], res.data[:, :30])
 
 
-def test_joint_layout_and_eq19_law_batch_exactly():
-    """Structural options split a batch into groups; the joint layout runs on numpy (no kernel)."""
+@pytest.mark.parametrize("backend", ["numpy", pytest.param("auto", marks=pytest.mark.slow)])
+def test_joint_layout_and_eq19_law_batch_exactly(backend):
+    """Structural options split a batch into groups; the joint layout runs on numpy (no kernel). (`auto` runs
+    the other groups on the plain nnasmc's kernel, compiled in the slow tier only.)"""
     base = {"base": "case2", "duration_s": 2.1}
     maps = [
         {**base, "controller": {"nnasmc": {"layout": "joint", "gamma": 5.0}}},
@@ -207,13 +210,12 @@ def test_joint_layout_and_eq19_law_batch_exactly():
         {**base, "controller": {"nnasmc": {"layout": "joint", "gamma": 20.0}}, "disturbance": {"amplitude_nm": 8.0}},
     ]
     scs = [scenario_from_mapping(m) for m in maps]
-    wants = [simulate(sc, "nnasmc").metrics for sc in scs]  # the single runs, once for both backends
-    for backend in ("numpy", "auto"):
-        batch = simulate_batch(scs, "nnasmc", backend=backend)
-        for want, got in zip(wants, batch):
-            for k in EXACT:
-                assert got[k] == want[k], (backend, k)
-            assert got["rmse_pos_m"] == pytest.approx(want["rmse_pos_m"], rel=1e-9)
+    wants = [simulate(sc, "nnasmc").metrics for sc in scs]  # the single runs
+    batch = simulate_batch(scs, "nnasmc", backend=backend)
+    for want, got in zip(wants, batch):
+        for k in EXACT:
+            assert got[k] == want[k], (backend, k)
+        assert got["rmse_pos_m"] == pytest.approx(want["rmse_pos_m"], rel=1e-9)
 
 
 def test_a_controller_without_batched_twin_fails_by_name(monkeypatch):

@@ -48,10 +48,15 @@ def _side_by_side(controller, sync=None, whole=True):
         assert compile_stack(fast, whole) and isinstance(fast.inner, CompiledInner)
         assert (fast.compiled is not None) == whole
         assert not compile_stack(fast, whole)  # (once)
-    else:
-        c = CompiledInner(fast.inner, compiled._kernel_for(controller), sync)
+    else:  # (what compile_stack does, with this sync)
+        from mwov_hil.control.compiled_stack import CompiledStack
+
+        kernel = compiled._kernel_for(controller)
+        c = CompiledInner(fast.inner, kernel, sync, eager=not whole)
         c.torque_limit_nm = fast.inner.torque_limit_nm
         fast.inner = c
+        if whole:
+            fast.compiled = CompiledStack(fast, c, compiled._cycle_fn(kernel.step, stack=True)[0])
     plant = Plant(sc.plant, sc.start_pose)
     frozen_at, resumed_at, bad_at = 1000, 1300, 2900  # (a NaN speed poisons q_d: every later cycle faults)
     reset_at = 2000  # (the operator's reset: odometry from the start pose, a fresh reference and controller)
@@ -83,8 +88,17 @@ def _side_by_side(controller, sync=None, whole=True):
     return ref, fast, None, active
 
 
-@pytest.mark.parametrize("whole", [True, False], ids=["stack", "inner"])
-@pytest.mark.parametrize("controller", sorted(compiled.SYNC))
+#: the one loop kernel the fast lane compiles: the shipped default's whole step (every HIL test's loop runs it).
+#: Every other pair (each kernel 10-30 s of CPU to compile cold) runs in the slow tier.
+LANE = {("nnasmc-robust", True)}
+
+
+def _tiered(pairs) -> list:
+    return [pytest.param(c, w, id=f"{c}-{'stack' if w else 'inner'}",
+                         marks=() if (c, w) in LANE else pytest.mark.slow) for c, w in pairs]
+
+
+@pytest.mark.parametrize("controller, whole", _tiered((c, w) for c in sorted(compiled.SYNC) for w in (True, False)))
 def test_compiled_control_equals_the_python_reference(controller, whole):
     ref, fast, differs_at, active = _side_by_side(controller, whole=whole)
     assert differs_at is None
@@ -108,20 +122,33 @@ def _stale_u_prev_from(m, st):
     st[16:20] = u_prev
 
 
-@pytest.mark.parametrize("controller, sync", [
-    ("nnasmc-ripple", compiled.Sync(_drop_wq_to, compiled._ripple_from, 5)),  # the weights lost on a freeze
-    ("nnasmc-ripple", compiled.Sync(compiled._ripple_to, compiled._ripple_from, None)),  # the limit never updated
-    ("dob", compiled.Sync(compiled._dob_to, _stale_u_prev_from, 3)),  # the applied torque not taken back
-    ("smc-eso", compiled.Sync(compiled._eso_to, compiled._eso_from, 4)),  # the limit written to the wrong slot
-], ids=["ripple-weights", "ripple-limit", "dob-resume", "smc-eso-limit-slot"])
-def test_a_wrong_state_sync_is_caught(controller, sync):
+def _drop_w_to(st, m):
+    compiled._robust_to(st, m)
+    m.w[:] = 0.0
+
+
+_SLOW = pytest.mark.slow  # (their inner kernels are compiled in the slow tier only)
+
+
+@pytest.mark.parametrize("controller, sync, whole", [
+    ("nnasmc-robust", compiled.Sync(_drop_w_to, compiled._robust_from), True),  # the weights lost on a freeze
+    pytest.param("nnasmc-ripple", compiled.Sync(_drop_wq_to, compiled._ripple_from, 5), False, marks=_SLOW),  # same
+    pytest.param("nnasmc-ripple", compiled.Sync(compiled._ripple_to, compiled._ripple_from, None), False,
+                 marks=_SLOW),  # the limit never updated
+    pytest.param("dob", compiled.Sync(compiled._dob_to, _stale_u_prev_from, 3), False,  # the applied torque not
+                 marks=_SLOW),  # taken back
+    pytest.param("smc-eso", compiled.Sync(compiled._eso_to, compiled._eso_from, 4), False,  # the limit in the
+                 marks=_SLOW),  # wrong slot
+], ids=["robust-weights-stack", "ripple-weights", "ripple-limit", "dob-resume", "smc-eso-limit-slot"])
+def test_a_wrong_state_sync_is_caught(controller, sync, whole):
     """The side-by-side run above finds a sync that loses or misplaces a state (so it can fail)."""
-    _, _, differs_at, _ = _side_by_side(controller, sync)
+    _, _, differs_at, _ = _side_by_side(controller, sync, whole)
     assert differs_at is not None
 
 
+@pytest.mark.parametrize("controller", ["nnasmc-robust", pytest.param("nnasmc-ripple", marks=_SLOW)])
 @pytest.mark.parametrize("part", ["odometry", "outer-integrator"])
-def test_a_wrong_stack_sync_is_caught(monkeypatch, part):
+def test_a_wrong_stack_sync_is_caught(monkeypatch, part, controller):
     """The same for the compiled stack's own state, copied out for a frozen step and back in after it."""
     from mwov_hil.control.compiled_stack import CompiledStack
 
@@ -137,5 +164,5 @@ def test_a_wrong_stack_sync_is_caught(monkeypatch, part):
             outer.integ = kept[1]
 
     monkeypatch.setattr(CompiledStack, "pull", wrong_pull)
-    _, _, differs_at, _ = _side_by_side("nnasmc-ripple")
+    _, _, differs_at, _ = _side_by_side(controller)
     assert differs_at is not None

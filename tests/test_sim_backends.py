@@ -15,7 +15,17 @@ from mwov_hil.sim import simulate
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed (pip install -e '.[sweep]')")
 
 
-@pytest.mark.parametrize("controller", list(CONTROLLERS))
+#: the one engine the fast lane compiles (the shipped default's: `run`, `sim` and the sweeps default to it);
+#: every other controller's (each 25-45 s of CPU to compile cold: the plant, sensors and metrics are inlined in
+#: every engine) is checked in the slow tier
+LANE_CONTROLLERS = ("nnasmc-robust",)
+
+
+def _tiered(controllers) -> list:
+    return [c if c in LANE_CONTROLLERS else pytest.param(c, marks=pytest.mark.slow) for c in controllers]
+
+
+@pytest.mark.parametrize("controller", _tiered(CONTROLLERS))
 def test_compiled_single_run_is_the_scalar_run(controller):
     if BATCH_CONTROLLERS.get(controller) is None or BATCH_CONTROLLERS[controller].kernel is None:
         pytest.skip(f"{controller!r} has no compiled kernel: `sim` runs it on the scalar loop")
@@ -29,9 +39,10 @@ def test_compiled_single_run_is_the_scalar_run(controller):
     assert a.metrics == b.metrics and a.faults == b.faults and a.diverged == b.diverged
 
 
-def test_compiled_single_run_of_a_diverging_run():
+@pytest.mark.parametrize("controller", _tiered(["nnasmc-robust", "smc"]))
+def test_compiled_single_run_of_a_diverging_run(controller):
     sc = dataclasses.replace(load_scenario("case1"), duration_s=3.0, trajectory_params={"speed_m_s": 30.0})
-    a, b = simulate(sc, "smc"), simulate(sc, "smc", backend="compiled")
+    a, b = simulate(sc, controller), simulate(sc, controller, backend="compiled")
     assert a.diverged and b.diverged and len(a.data) < sc.steps
     np.testing.assert_array_equal(a.data, b.data)
     assert a.metrics == b.metrics

@@ -70,8 +70,9 @@ def largest_difference(exact: list[dict], fast: list[dict]) -> tuple[float, str]
 
 
 @needs_numba
-@pytest.mark.parametrize("controller", ["nnasmc-robust", "pid"])
+@pytest.mark.parametrize("controller", ["nnasmc-robust", pytest.param("pid", marks=pytest.mark.slow)])
 def test_fast_metrics_within_the_stated_tolerance(controller):
+    """(The fast lane: the shipped default, the one fast engine it compiles; pid's pair in the slow tier.)"""
     scs = study(8, 3.0)
     exact = simulate_batch(scs, controller, backend="compiled", math="exact")
     fast = simulate_batch(scs, controller, backend="compiled", math="fast")
