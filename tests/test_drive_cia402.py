@@ -226,8 +226,9 @@ def test_bad_eds_and_options_are_one_line_config_errors(tmp_path):
         with pytest.raises(DriveConfigError) as e:
             build_config("cia402", options=opts)
         assert words in str(e.value) and "\n" not in str(e.value), str(e.value)
-    r = subprocess.run([sys.executable, "-m", "mwov_hil", "run", "--drives", "cia402", "--cia402-eds", "/no/such.eds",
-                        "--no-log", "-q"], capture_output=True, text=True, timeout=60)
+    from inproc import cli  # run's entry point in this process: refused before any bus or child starts
+
+    r = cli("run", "--drives", "cia402", "--cia402-eds", "/no/such.eds", "--no-log", "-q")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "no such file" in r.stderr
 
 

@@ -189,11 +189,18 @@ def test_split_by_size(tmp_path):
     assert rep["timing"]["cycles"] == summary["timing"]["cycles"] == 4000
 
 
-def test_split_flags_are_checked():
+def _here(args: list[str], cwd) -> subprocess.CompletedProcess:
+    """A refusal (it ends before any bus, child or file): the entry point in this process (tests/inproc.py)."""
+    from inproc import cli
+
+    return cli(*args, cwd=cwd)
+
+
+def test_split_flags_are_checked(tmp_path):
     for args, text in ((["--split-minutes", "0"], "--split-minutes must be"),
                        (["--split-mb", "nan"], "--split-mb must be"),
                        (["--split-minutes", "1", "--no-log"], "cannot be combined with --no-log")):
-        p = _cli(["run", "--duration", "1"] + args)
+        p = _here(["run", "--duration", "1"] + args, tmp_path)
         assert p.returncode == 2 and text in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
     with pytest.raises(ValueError):
         SplitPolicy(minutes=-1)
@@ -253,9 +260,9 @@ def test_a_day_long_run_is_accepted_and_its_estimate_printed(tmp_path):
 
 
 def test_a_log_that_cannot_fit_on_its_disk_is_refused(tmp_path):
-    p = _cli(["run", "--duration", "1e7", "--log-dir", str(tmp_path)])  # 115 days: ~5.7 TB of log
+    p = _here(["run", "--duration", "1e7", "--log-dir", str(tmp_path / "logs")], tmp_path)  # 115 days: ~5.7 TB
     assert p.returncode == 2 and "GB free" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
-    assert not list(tmp_path.iterdir())  # refused before anything was created
+    assert not list(tmp_path.iterdir())  # refused before anything was created (no logs/, nothing in the cwd)
 
 
 @pytest.mark.slow
