@@ -156,9 +156,13 @@ def _monitor(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
 
 
 def test_bad_input_is_one_line_and_exit_2():
-    for args in (["--duration", "-1", "--json"], ["--rate", "0", "--json"], ["--drives", "nosuch", "--json"],
-                 ["--dbc", "/no/such.dbc", "--json"]):
-        r = _monitor(*args)
+    from inproc import cli
+
+    # the first as a real `python -m mwov_hil monitor`, the rest through its entry point in this process
+    # (tests/inproc.py; all are refused before a bus is opened)
+    for k, args in enumerate((["--duration", "-1", "--json"], ["--rate", "0", "--json"],
+                              ["--drives", "nosuch", "--json"], ["--dbc", "/no/such.dbc", "--json"])):
+        r = _monitor(*args) if k == 0 else cli("monitor", *args, cwd=ROOT)
         assert r.returncode == 2, (args, r.stderr)
         assert r.stderr.count("\n") == 1 and r.stderr.startswith("mwov-hil monitor: error:"), r.stderr
 
