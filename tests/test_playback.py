@@ -82,7 +82,7 @@ def test_replay_onto_a_bus_plays_a_run_log(tmp_path):
 
     n_tx = topic_counts(read_summary(log))["/can/tx"]
     assert res["frames"] == n_tx == len(got) > 0 and set(res["timing_error_us"]) == {"p50_us", "p99_us", "max_us"}
-    bad = subprocess.run(
-        [PY, "-m", "mwov_hil", "replay", str(log), "--onto", "nocolon"], capture_output=True, text=True
-    )
+    from inproc import cli  # a refusal before any bus opens: the entry point in this process
+
+    bad = cli("replay", str(log), "--onto", "nocolon")
     assert bad.returncode == 2 and "INTERFACE:CHANNEL" in bad.stderr

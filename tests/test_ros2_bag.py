@@ -66,5 +66,7 @@ def test_rosbags_reads_the_bag_directory(bag):
 
 def test_an_existing_directory_is_refused(bag, tmp_path):
     log, out = bag
-    e = subprocess.run([PY, "-m", "mwov_hil", "export", str(log), "--ros2", str(out)], capture_output=True, text=True)
+    from inproc import cli  # the refusal through export's entry point in this process (the bag above: a process)
+
+    e = cli("export", str(log), "--ros2", str(out))
     assert e.returncode == 2 and "exists" in e.stderr
