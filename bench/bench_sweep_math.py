@@ -23,6 +23,9 @@ fast 1,000-run sweeps (the same runs, joined on run_id).
 
     python bench/bench_sweep_math.py --old-python /tmp/oldvenv/bin/python   # ~15 min on a quiet 2-core machine
     python bench/bench_sweep_math.py --quick                   # a smoke run
+    # one row, exact only, three rounds, two older trees beside this one (no overhead / fixed-cost parts):
+    python bench/bench_sweep_math.py --older-python OLDER/bin/python --old-python OLD/bin/python \
+        --rows 1000 --maths exact --repeat 3 --no-extras
 """
 
 from __future__ import annotations
