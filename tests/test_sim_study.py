@@ -40,10 +40,11 @@ def test_the_plan_lists_every_scenario_plant_outer_and_controller_in_order():
 
 def test_progress_reaches_the_whole_study_and_rows_match_results():
     seen = []
-    req = SimRequest(scenarios=["case2"], controllers=["pid", "smc"], duration_s=0.3, log=False)
+    # (two controllers whose engines the fast lane compiles anyway: each other one costs ~30 s of CPU cold)
+    req = SimRequest(scenarios=["case2"], controllers=["pid", "nnasmc-robust"], duration_s=0.3, log=False)
     out = SimStudy(req, progress=lambda done, total, label: seen.append((done, total, label))).execute()
-    assert seen[-1][:2] == (600, 600) and {s[2] for s in seen} == {"case2/paper/pid", "case2/paper/smc"}
-    assert [r["controller"] for r in out.rows] == [r.controller for r in out.results] == ["pid", "smc"]
+    assert seen[-1][:2] == (600, 600) and {s[2] for s in seen} == {"case2/paper/pid", "case2/paper/nnasmc-robust"}
+    assert [r["controller"] for r in out.rows] == [r.controller for r in out.results] == ["pid", "nnasmc-robust"]
     assert out.rows[0]["rmse_pos_m"] == out.results[0].metrics["rmse_pos_m"] and out.exit_code == 0
 
 
