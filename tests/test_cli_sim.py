@@ -23,7 +23,7 @@ def test_sim_json_has_the_documented_keys_and_values():
         "--scenario",
         "case2",
         "--controller",
-        "pid,nnasmc",
+        "pid,nnasmc-robust",  # (engines the fast lane compiles anyway: each other one costs ~30 s of CPU cold)
         "--plant",
         "paper,mismatch",
         "--duration",
@@ -34,9 +34,9 @@ def test_sim_json_has_the_documented_keys_and_values():
     rows = json.loads(p.stdout)
     assert [(r["plant"], r["controller"]) for r in rows] == [
         ("paper", "pid"),
-        ("paper", "nnasmc"),
+        ("paper", "nnasmc-robust"),
         ("mismatch", "pid"),
-        ("mismatch", "nnasmc"),
+        ("mismatch", "nnasmc-robust"),
     ]
     for r in rows:
         for k in ("scenario", "plant", "controller", "rmse_pos_m", "rmse_phi_rad", "max_pos_m", "rmse_wheel_rad_s",
@@ -48,7 +48,7 @@ def test_sim_json_has_the_documented_keys_and_values():
 
 def test_sim_table_and_plots(tmp_path):
     p = sh(
-        "sim", "--scenario", "case1", "--controller", "smc,nnasmc-robust", "--duration", "3", "--plot", str(tmp_path)
+        "sim", "--scenario", "case1", "--controller", "pid,nnasmc-robust", "--duration", "3", "--plot", str(tmp_path)
     )
     assert p.returncode == 0, p.stderr
     assert "nnasmc-robust" in p.stdout and "RMSE pos m" in p.stdout
