@@ -153,11 +153,14 @@ def test_the_emulator_command_serves_repeated_channels(can_dir):
     p = subprocess.run(base + ["--duration", "0.3"], capture_output=True, text=True, timeout=60, env=env)
     assert p.returncode == 0, p.stderr
     assert "channel=left; interface=loopback, channel=right" in p.stdout
-    p = subprocess.run(base + ["--bus-of-wheel", "0,0,0,0", "--duration", "0.3"], capture_output=True, text=True,
-                       timeout=60, env=env)
+    # the refusals through the same entry point in this process (tests/inproc.py: they end before any bus opens)
+    from inproc import run_inprocess
+
+    args = ["plant_emulator", *base[3:]]
+    p = run_inprocess([*args, "--bus-of-wheel", "0,0,0,0", "--duration", "0.3"], can_dir, env={"MWOV_CAN_DIR": can_dir})
     assert p.returncode == 2 and p.stderr.strip().splitlines() == ["plant-emulator: error: bus 1 has no wheel on it"]
-    p = subprocess.run(base + ["-b", "1000000", "-b", "500000", "-b", "250000", "--duration", "0.3"],
-                       capture_output=True, text=True, timeout=60, env=env)
+    p = run_inprocess([*args, "-b", "1000000", "-b", "500000", "-b", "250000", "--duration", "0.3"], can_dir,
+                      env={"MWOV_CAN_DIR": can_dir})
     assert p.returncode == 2 and "--bitrate given 3 times for 2 buses" in p.stderr
 
 
@@ -188,12 +191,18 @@ def test_buses_in_the_robot_file():
             robot_from_mapping({"vehicle": veh, "buses": buses}, "r.toml")
 
 
-def _run_cli(args, tmp_path, timeout=300):
+def _run_cli(args, tmp_path, timeout=300, here=False):
+    """`python -m mwov_hil run ARGS` as a real process, or (here=True: bad flags, refused before any bus or
+    child starts) through the same entry point in this process (tests/inproc.py)."""
     import os
     import subprocess
     import tempfile
 
+    from inproc import run_inprocess
+
     with tempfile.TemporaryDirectory(prefix="can-") as can_dir:  # a short path: AF_UNIX (conftest's can_dir)
+        if here:
+            return run_inprocess(["mwov_hil", "run", *args], tmp_path, env={"MWOV_CAN_DIR": can_dir})
         env = dict(os.environ, MWOV_CAN_DIR=can_dir)
         return subprocess.run([sys.executable, "-m", "mwov_hil", "run", *args], capture_output=True, text=True,
                               timeout=timeout, env=env, cwd=tmp_path)
@@ -227,7 +236,7 @@ def test_run_on_two_embedded_buses_in_lockstep(tmp_path):
     (["-i", "virtual", "-c", "a", "-c", "b", "--drives", "odrive"], "in-process emulator"),
 ])
 def test_bad_bus_flags_are_one_line_and_exit_2(args, msg, tmp_path):
-    p = _run_cli([*args, "--duration", "1", "--no-log"], tmp_path, timeout=120)
+    p = _run_cli([*args, "--duration", "1", "--no-log"], tmp_path, here=True)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and msg in lines[0], lines
