@@ -23,6 +23,7 @@ SIGKILL loses at most the messages of the unfinished chunk (and the writer's que
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -33,6 +34,7 @@ from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -129,6 +131,20 @@ FAST_PATH_MCAP = "1.6.0"
 _MSG_HEAD = struct.Struct("<BQHIQQ")  # Message record: opcode 0x05, length, channel, sequence, log, publish time
 
 
+class _PackedMessageIndex(MessageIndex):
+    """mcap's MessageIndex with its (log time, offset) pairs packed in one struct.pack: the same record bytes.
+    mcap 1.6.0 writes each pair with two `write8` calls (two packs, two writes) when a chunk closes: ~1 us per
+    message, every message of the run."""
+
+    def write(self, stream: Any) -> None:
+        recs = self.records
+        stream.start_record(Opcode.MESSAGE_INDEX)
+        stream.write2(self.channel_id)
+        stream.write4(len(recs) * 16)
+        stream.write(struct.pack(f"<{2 * len(recs)}Q", *itertools.chain.from_iterable(recs)))
+        stream.finish_record()
+
+
 def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
     """`w.add_message` without its per-message Message object and field-by-field writes.
 
@@ -158,7 +174,7 @@ def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, i
         buf.write(data)
         mi = indices.get(channel_id)
         if mi is None:
-            mi = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            mi = indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
         mi.records.append((log_time, off))
         if cb.num_messages == 0 or log_time < cb.message_start_time:
             cb.message_start_time = log_time
