@@ -43,7 +43,8 @@ def _timed(cmd: list[str], cwd: Path) -> tuple[float, float, int, str]:
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     lines = [x for x in p.stdout.splitlines() if x.strip()]
     tail = next((x for x in reversed(lines) if re.search(r"\d+ (passed|failed|error|skipped|deselected)", x)), "")
-    return wall, cpu, p.returncode, tail.strip("= ")
+    compiles = next((x for x in lines if x.startswith("numba compiles during the tests:")), "")
+    return wall, cpu, p.returncode, tail.strip("= ") + (f"; {compiles}" if compiles else "")
 
 
 def _python(tree: Path) -> str:
