@@ -96,12 +96,12 @@ def _groups(xml: Path) -> tuple[collections.Counter, float]:
     return per_file, total
 
 
-def lane_table(trees: dict[str, Path]) -> None:
+def lane_table(trees: dict[str, Path], keep: Path | None = None) -> None:
     print(f"load before: {_load()}")
     res = {}
     for name, tree in trees.items():
         with tempfile.TemporaryDirectory(prefix="bench-lane-") as d:
-            xml = Path(d) / "lane.xml"
+            xml = (keep or Path(d)) / f"lane-{name}.xml"
             wall, cpu, code, tail = _timed([_python(tree), "-m", "pytest", "-q", "-p", "no:cacheprovider",
                                             f"--junitxml={xml}"], tree)
             per_file, total = _groups(xml) if xml.exists() else (collections.Counter(), 0.0)
@@ -125,11 +125,12 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--other", type=Path, required=True, help="another checkout with its own .venv (e.g. main)")
     ap.add_argument("--lane", action="store_true", help="the whole fast lane in each, not single files")
+    ap.add_argument("--keep-xml", type=Path, metavar="DIR", help="with --lane: keep each lane's JUnit XML in DIR")
     ap.add_argument("files", nargs="*", help="test files, relative to the checkouts")
     a = ap.parse_args(argv)
     trees = {"other": a.other.resolve(), "this": HERE}
     if a.lane:
-        lane_table(trees)
+        lane_table(trees, a.keep_xml.resolve() if a.keep_xml else None)
     elif a.files:
         files_table(trees, a.files)
     else:
