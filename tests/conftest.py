@@ -15,6 +15,25 @@ for _var, _prefix in (("MWOV_HIL_LOG_DIR", "mwov-hil-test-logs-"), ("MWOV_CAN_DI
         os.environ[_var] = os.environ[_ours] = tempfile.mkdtemp(prefix=_prefix + (f"{_WORKER}-" if _WORKER else ""))
 
 
+# --- hypothesis imported as a library, not assert-rewritten ----------------------------------------------
+# pytest rewrites the asserts of every module of a distribution that ships a pytest plugin (hypothesis does,
+# by an entry point), which means parsing and recompiling hypothesis's ~90 modules in every test process:
+# 2-3 s of CPU in each xdist worker, and every time where bytecode is not written (PYTHONDONTWRITEBYTECODE).
+# Its own asserts need no introspection here; our test files are still rewritten. (`_must_rewrite` is
+# pytest's set of marked names; where it is missing, nothing changes.)
+def _hypothesis_not_rewritten() -> None:
+    import sys
+
+    for finder in sys.meta_path:
+        marked = getattr(finder, "_must_rewrite", None)
+        if isinstance(marked, set) and type(finder).__name__ == "AssertionRewritingHook":
+            marked.difference_update({n for n in marked if n == "hypothesis" or n.startswith("_hypothesis")})
+            getattr(finder, "_marked_for_rewrite_cache", {}).clear()
+
+
+_hypothesis_not_rewritten()
+
+
 # --- the fast lane runs on every core (pytest-xdist: -n auto --dist loadgroup) ----------------------------
 # Set here rather than in pyproject's addopts so that a venv without pytest-xdist still runs (in one
 # process) instead of refusing `-n`. The other tiers stay in one process: a second worker beside a 1 kHz

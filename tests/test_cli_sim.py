@@ -23,12 +23,16 @@ def test_sim_json_has_the_documented_keys_and_values():
         "--scenario",
         "case2",
         "--controller",
-        "pid,nnasmc-robust",  # (engines the fast lane compiles anyway: each other one costs ~30 s of CPU cold)
+        "pid,nnasmc-robust",
         "--plant",
         "paper,mismatch",
         "--duration",
         "4",
         "--json",
+        # the reference loop (the same numbers bit for bit: test_sim_backends): pid's compiled engine is not the
+        # subject here and costs ~25 s of CPU to compile on a new machine (the scalar run: ~0.1 s)
+        "--backend",
+        "scalar",
     )
     assert p.returncode == 0, p.stderr
     rows = json.loads(p.stdout)
@@ -48,7 +52,8 @@ def test_sim_json_has_the_documented_keys_and_values():
 
 def test_sim_table_and_plots(tmp_path):
     p = sh(
-        "sim", "--scenario", "case1", "--controller", "pid,nnasmc-robust", "--duration", "3", "--plot", str(tmp_path)
+        "sim", "--scenario", "case1", "--controller", "pid,nnasmc-robust", "--duration", "3", "--plot", str(tmp_path),
+        "--backend", "scalar",  # (the figures, not the compiled engine, are the subject: see above)
     )
     assert p.returncode == 0, p.stderr
     assert "nnasmc-robust" in p.stdout and "RMSE pos m" in p.stdout

@@ -54,7 +54,9 @@ def test_sim_outer_flag_runs_every_controller_with_each_loop(sim_study):
 
 
 def test_sim_set_runs_the_named_set_on_both_plants(sim_study):
-    out = sim_study(scenarios=["case1"], scenario_set="generalisation", controllers=["pid"], duration_s=0.5)
+    # (the reference loop: the set, not pid's compiled engine, is the subject; that one costs ~25 s of CPU cold)
+    out = sim_study(scenarios=["case1"], scenario_set="generalisation", controllers=["pid"], duration_s=0.5,
+                    backend="scalar")
     assert [r["scenario"] for r in out.rows[::2]] == list(SCENARIO_SETS["generalisation"])
     assert {r["plant"] for r in out.rows} == {"paper", "mismatch"}
     assert out.logs == [] and len(out.plan.jobs) == 2 * len(SCENARIO_SETS["generalisation"])

@@ -85,9 +85,10 @@ def test_sim_json_metrics_equal_metrics_from_its_mcap(tmp_path):
     """Real subprocesses: `sim --json` writes logs; load_run -> series_from_arrays -> compute_metrics and
     `analyze --json` give the printed numbers (to 1e-9)."""
     env = {**os.environ, "MWOV_HIL_LOG_DIR": str(tmp_path / "env-dir")}
-    # (controllers whose engines the fast lane compiles anyway: each other one costs ~30 s of CPU cold)
+    # (the reference loop, the same numbers bit for bit (test_sim_backends): the log, not a compiled engine, is
+    # the subject, and pid's engine costs ~25 s of CPU to compile on a new machine)
     p = subprocess.run(EXE + ["sim", "--scenario", "case1", "--controller", "pid,nnasmc-robust", "--plant",
-                              "paper,mismatch",
+                              "paper,mismatch", "--backend", "scalar",
                               "--duration", "3", "--json", "--log-dir", str(tmp_path)],
                        capture_output=True, text=True, timeout=300, env=env)
     assert p.returncode == 0, p.stderr
@@ -120,10 +121,11 @@ def test_sim_no_log_and_env_dir(tmp_path):
     from inproc import run_inprocess
 
     env = {"MWOV_HIL_LOG_DIR": str(tmp_path / "from-env")}
-    p = run_inprocess(["mwov_hil", "sim", "-C", "pid", "--duration", "0.5", "--no-log"], tmp_path, env=env)
+    # (the shipped default's controller, whose engine the fast lane compiles anyway)
+    p = run_inprocess(["mwov_hil", "sim", "-C", "nnasmc-robust", "--duration", "0.5", "--no-log"], tmp_path, env=env)
     assert p.returncode == 0 and "log:" not in p.stderr and not any(tmp_path.iterdir())
-    p = run_inprocess(["mwov_hil", "sim", "-C", "pid", "--duration", "0.5"], tmp_path, env=env)
-    assert p.returncode == 0 and len(list((tmp_path / "from-env").glob("*_case1_pid.mcap"))) == 1
+    p = run_inprocess(["mwov_hil", "sim", "-C", "nnasmc-robust", "--duration", "0.5"], tmp_path, env=env)
+    assert p.returncode == 0 and len(list((tmp_path / "from-env").glob("*_case1_nnasmc-robust.mcap"))) == 1
 
 
 def _cycles(t):
