@@ -738,3 +738,33 @@ def test_a_member_that_waits_on_fileno_before_any_recv_is_woken(tmp_path):
     finally:
         a.shutdown()
         b.shutdown()
+
+
+_SLOTS = [s for s in can.Message.__slots__ if s != "__weakref__"]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0, 2e9, allow_nan=False), st.integers(0, 0x7FF), st.booleans(), st.integers(0, 15),
+       st.binary(max_size=8), st.sampled_from([None, "ch", 3]))
+def test_classic_message_is_the_constructors_message(ts: float, can_id: int, is_rx: bool, dlc: int, data: bytes,
+                                                     channel) -> None:
+    from mwov_hil.bus.loopback import _classic_message_fast, _classic_message_init, classic_message
+
+    assert classic_message is _classic_message_fast  # (python-can's slots are the ones this module knows)
+    want = _classic_message_init(ts, can_id, is_rx, dlc, data, channel)
+    got = classic_message(ts, can_id, is_rx, dlc, data, channel)
+    assert type(got) is can.Message
+    assert [getattr(got, s) for s in _SLOTS] == [getattr(want, s) for s in _SLOTS]
+    assert type(got.data) is bytearray and got.data is not data
+
+
+def test_a_received_classic_frame_is_unpack_frames_message(bus_factory):
+    a, b = bus_factory(), bus_factory()
+    b.recv(0.0)
+    a.send(msg(0x123, b"\x01\x02\x03"))
+    a.send(msg(0x7FF, b""))
+    got = b.recv_batch(0.5)
+    assert len(got) == 2
+    for m, (i, d) in zip(got, [(0x123, b"\x01\x02\x03"), (0x7FF, b"")]):
+        want = unpack_frame(HEADER.pack(i, len(d), 0, 0, 0) + d.ljust(8, b"\0"), m.timestamp, True, "ch")
+        assert [getattr(m, s) for s in _SLOTS] == [getattr(want, s) for s in _SLOTS]

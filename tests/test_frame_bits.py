@@ -6,6 +6,7 @@ still read."""
 from __future__ import annotations
 
 import io
+import os
 import shutil
 import tempfile
 import time
@@ -264,3 +265,41 @@ def test_an_odrive_run_exports_its_heartbeat_requests_as_remote_frames(tmp_path)
     assert {f"{n << 5 | 0x01:03X}#R8" for n in range(4)} <= set(remote)
     assert all(x.endswith(" T") for x in lines if "#R" in x)  # sent by the host
     assert not any(x.split()[2] in ("001#", "021#", "041#", "061#") for x in lines)  # never an empty data frame
+
+
+def test_frame_io_logs_every_kind_of_received_frame_with_its_flags():
+    """The plain classic frame's short way through FrameIO.recv logs what the general way does: every flag
+    combination python-can can hand over (BRS or ESI without FD too), on a bus with channel names."""
+    chan = f"fio-{os.getpid()}"
+    tx, rx = can.Bus(interface="virtual", channel=chan), can.Bus(interface="virtual", channel=chan)
+    logged: list[tuple] = []
+    try:
+        fio = FrameIO(rx, on_frame=lambda *a: logged.append(a), taps={0x7F0: lambda m: logged.append(("tap",))})
+        kinds = [dict(), dict(is_extended_id=True, arbitration_id=0x1234567), dict(is_fd=True, data=bytes(12)),
+                 dict(is_fd=True, bitrate_switch=True), dict(bitrate_switch=True), dict(error_state_indicator=True),
+                 dict(is_remote_frame=True, data=b"", dlc=4), dict(is_error_frame=True), dict(arbitration_id=0x7F0),
+                 dict(data=b"")]
+        sent = []
+        for k in kinds:
+            kw = dict(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False)
+            kw.update(k)
+            m = can.Message(**kw)
+            tx.send(m)
+            sent.append(m)
+        got: list[can.Message] = []
+        deadline = time.monotonic() + 2
+        while len(logged) < len(kinds) + 1 and time.monotonic() < deadline:
+            got += fio.recv(0.1)
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    frames = [a for a in logged if a != ("tap",)]
+    assert ("tap",) in logged and len(frames) == len(kinds)
+    for a, m in zip(frames, sent):
+        flags = (F_EXT * m.is_extended_id | F_RTR * m.is_remote_frame | F_ERR * m.is_error_frame | F_FD * m.is_fd
+                 | F_BRS * m.bitrate_switch | F_ESI * m.error_state_indicator)
+        assert a[1:] == (m.arbitration_id, bytes(m.data), False, a[4], flags, m.dlc, chan)
+        assert a[4] is None or isinstance(a[4], int)
+    # the drive gets the data frames only (not the remote, error or 29-bit one, nor the tapped sideband)
+    assert [m.arbitration_id for m in got] == [0x123] * 6
+    assert fio.other_frames == 3 and fio.frames_rx == len(kinds)

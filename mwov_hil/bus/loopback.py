@@ -227,6 +227,38 @@ def unpack_frame(frame: bytes, timestamp: float, is_rx: bool, channel: Any) -> M
                    data=None if rtr else frame[8:8 + n], channel=channel, check=False)
 
 
+#: can.Message's slots as this module knows them; where python-can has others, `classic_message` is the constructor
+_MESSAGE_SLOTS = frozenset(("__weakref__", "arbitration_id", "bitrate_switch", "channel", "data", "dlc",
+                            "error_state_indicator", "is_error_frame", "is_extended_id", "is_fd", "is_remote_frame",
+                            "is_rx", "timestamp"))
+_new_message = Message.__new__
+
+
+def _classic_message_fast(timestamp: float, can_id: int, is_rx: bool, dlc: int, data: bytes, channel: Any) -> Message:
+    m = _new_message(Message)
+    m.timestamp = timestamp
+    m.arbitration_id = can_id
+    m.is_extended_id = m.is_remote_frame = m.is_error_frame = m.is_fd = False
+    m.bitrate_switch = m.error_state_indicator = False
+    m.channel = channel
+    m.is_rx = is_rx
+    m.data = bytearray(data)
+    m.dlc = dlc
+    return m
+
+
+def _classic_message_init(timestamp: float, can_id: int, is_rx: bool, dlc: int, data: bytes, channel: Any) -> Message:
+    return Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=False, is_rx=is_rx, dlc=dlc, data=data,
+                   channel=channel, check=False)
+
+
+#: `Message(timestamp=..., arbitration_id=can_id, is_extended_id=False, is_rx=..., dlc=..., data=..., channel=...,
+#: check=False)`, every attribute the same (tests/test_bus_loopback.py compares them), with the slots stored
+#: directly: the constructor's keyword handling was half the cost of a received frame (1.8 -> 0.6 us each)
+classic_message = (_classic_message_fast if set(getattr(Message, "__slots__", ())) == _MESSAGE_SLOTS
+                   and Message.__init__.__module__ == "can.message" else _classic_message_init)
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -669,9 +701,8 @@ class LoopbackBus(BusABC):
                 if not can_id & _SPECIAL and n <= 8:
                     # a classic 11-bit data frame, nearly every frame here: unpack_frame's result, built
                     # directly (the Message's other flags are their defaults)
-                    msg = Message(timestamp=ts / 1e9, arbitration_id=can_id, is_extended_id=False, is_rx=token != own,
-                                  dlc=len8 if n == 8 and 8 < len8 <= 15 else n, data=frame[8:8 + n],
-                                  channel=self._msg_channel, check=False)
+                    msg = classic_message(ts / 1e9, can_id, token != own, len8 if n == 8 and 8 < len8 <= 15 else n,
+                                          frame[8:8 + n], self._msg_channel)
                     if self._filters is not None and not self._matches_filters(msg):
                         continue
                     self._received += 1

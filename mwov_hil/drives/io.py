@@ -210,16 +210,17 @@ class FrameIO:
         bits = _BITS
         self.frames_rx += len(msgs)
         n_bits = 0
+        last_ch: Any = None  # (a batch comes from one channel: its name is looked up once)
+        last_name = name
         for m in msgs:
             data = m.data
             if type(data) is not bytes:
                 data = bytes(data)
-            ext, fd, brs = m.is_extended_id, m.is_fd, m.bitrate_switch
-            b = bits.get((len(data), ext, fd, brs))  # (nominal_bits' cache, inline: this runs for every frame)
-            n_bits += b if b is not None else nominal_bits(len(data), ext, fd, brs)
             ch = m.channel
             if ch is None:
                 bus = name
+            elif ch is last_ch:
+                bus = last_name
             else:
                 try:
                     got = names.get(ch)  # (a channel's one-word name, once per channel, not once per frame)
@@ -227,12 +228,30 @@ class FrameIO:
                         got = names[ch] = "_".join(str(ch).split())
                 except TypeError:  # (a channel python-can cannot hash)
                     got = "_".join(str(ch).split())
-                bus = got
-            err, rtr = m.is_error_frame, m.is_remote_frame
+                bus = last_name = got
+                last_ch = ch
+            ext, fd, brs, err, rtr = m.is_extended_id, m.is_fd, m.bitrate_switch, m.is_error_frame, m.is_remote_frame
+            esi = m.error_state_indicator
+            ts = m.timestamp
+            if not (ext or fd or brs or err or rtr or esi):
+                # a plain classic data frame, nearly every frame: flags 0, and no frame kind to count apart
+                b = bits.get((len(data), False, False, False))  # (nominal_bits' cache, inline)
+                n_bits += b if b is not None else nominal_bits(len(data), False, False, False)
+                try:
+                    log(clock(), m.arbitration_id, data, False, int(ts * 1e9) if ts else None, 0, m.dlc, bus)
+                except Exception:
+                    self.log_errors += 1
+                tap = taps.get(m.arbitration_id)
+                if tap is not None:
+                    tap(m)
+                    continue
+                out.append(m)
+                continue
+            b = bits.get((len(data), ext, fd, brs))
+            n_bits += b if b is not None else nominal_bits(len(data), ext, fd, brs)
             try:
-                log(clock(), m.arbitration_id, data, False, int(m.timestamp * 1e9) if m.timestamp else None,
-                    F_EXT * ext | F_RTR * rtr | F_ERR * err | F_FD * fd | F_BRS * brs | F_ESI * m.error_state_indicator,
-                    m.dlc, bus)
+                log(clock(), m.arbitration_id, data, False, int(ts * 1e9) if ts else None,
+                    F_EXT * ext | F_RTR * rtr | F_ERR * err | F_FD * fd | F_BRS * brs | F_ESI * esi, m.dlc, bus)
             except Exception:
                 self.log_errors += 1
             if err or rtr or (ext and not self.accept_extended):
