@@ -43,6 +43,8 @@ from mwov_hil.scenarios import load_scenario
 
 PY = sys.executable
 STAGES = ("poll", "read", "assess", "step", "write", "record")
+#: inside poll (where the drive has them): the bus receive + log of each frame, and the decode + checks
+SUBSTAGES = ("poll.recv", "poll.bus", "poll.decode")
 
 
 def _timed(acc: dict[str, list[int]], stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -69,22 +71,42 @@ def cpu_s(pid: int) -> float:
     return (int(v[11]) + int(v[12])) / HZ
 
 
-def run(seconds: float, controller: str, control: str, profile: int) -> None:
+def run(seconds: float, controller: str, control: str, profile: int, realtime: bool = False,
+        fixed_spin: bool = False) -> None:
     sc = dataclasses.replace(load_scenario("case2"), duration_s=seconds)
     spec = embedded_bus_spec()
-    emu = Child("emu", [PY, "-m", "plant_emulator", *spec.to_args(), "--scenario", "case2", "--lockstep", "-q"],
+    prof_emu = ["-m", "cProfile", "-o", os.environ["PROFILE_EMU"]] if os.environ.get("PROFILE_EMU") else []
+    emu = Child("emu", [PY, *prof_emu, "-m", "plant_emulator", *spec.to_args(), "--scenario", "case2",
+                 *([] if realtime else ["--lockstep"]), "-q"],
                 r"plant-emulator: ready", echo_stderr=False)
     emu.start()
     bus: can.BusABC = open_bus(spec)
     sink = open_process_run_log(Path(tempfile.mkdtemp(prefix="profile-cycle-")), "case2", controller,
-                                mode="hil-lockstep", config={}, attachments={})
+                                mode="hil" if realtime else "hil-lockstep", config={}, attachments={})
     kw: dict[str, Any] = {} if control == "auto" else {"control": control}  # (auto: also a checkout without it)
-    node = make_node(bus, sc, controller, node=NodeConfig(lockstep=True), sink=sink,
+    ncfg: dict[str, Any] = {"lockstep": not realtime}
+    if "adaptive_spin" in {f.name for f in dataclasses.fields(NodeConfig)}:  # (an older checkout has no such field)
+        ncfg["adaptive_spin"] = not fixed_spin
+    node = make_node(bus, sc, controller, node=NodeConfig(**ncfg), sink=sink,
                      on_event=lambda level, text: print(f"  {level}: {text}", file=sys.stderr), **kw)
-    acc: dict[str, list[int]] = {s: [] for s in STAGES}
+    acc: dict[str, list[int]] = {s: [] for s in STAGES + SUBSTAGES}
+    pacers: list[Any] = []
+    make_pacer = node._pacer
+
+    def keep_pacer() -> Any:
+        pacers.append(make_pacer())
+        return pacers[-1]
+
+    node._pacer = keep_pacer  # type: ignore[method-assign]
     d, rec, sup = node.drive, node.rec, node.sup
     if not profile:
         d.poll = _timed(acc, "poll", d.poll)  # type: ignore[method-assign]
+        io_, dec = getattr(d, "io", None), getattr(d, "decoder", None)
+        if io_ is not None and dec is not None and hasattr(dec, "decode_batch"):
+            io_.recv = _timed(acc, "poll.recv", io_.recv)
+            if getattr(io_, "_batch", None) is not None:
+                io_._batch = _timed(acc, "poll.bus", io_._batch)
+            dec.decode_batch = _timed(acc, "poll.decode", dec.decode_batch)
         d.read = _timed(acc, "read", d.read)  # type: ignore[method-assign]
         d.write = _timed(acc, "write", d.write)  # type: ignore[method-assign]
         sup.assess = _timed(acc, "assess", sup.assess)  # type: ignore[method-assign]
@@ -102,6 +124,12 @@ def run(seconds: float, controller: str, control: str, profile: int) -> None:
         t_cpu = time.thread_time()
         assert emu.proc is not None
         pids = {"controller": os.getpid(), "plant emulator": emu.proc.pid, "log writer": sink.proc.pid}
+        if os.environ.get("PIN"):  # experiment: controller on one CPU, the rest on the other
+            a, b = (int(x) for x in os.environ["PIN"].split(","))
+            os.sched_setaffinity(0, {a})
+            for p in (emu.proc.pid, sink.proc.pid):
+                for t in os.listdir(f"/proc/{p}/task"):
+                    os.sched_setaffinity(int(t), {b})
         c0 = {k: cpu_s(p) for k, p in pids.items()}
         if profile:
             pr.enable()
@@ -116,23 +144,31 @@ def run(seconds: float, controller: str, control: str, profile: int) -> None:
         emu.stop()
         sink.close()
     n = res.n_cycles
-    print(f"{controller} ({type(node.stack.inner).__name__}), {n} lockstep cycles, load {os.getloadavg()[0]:.2f}; "
+    print(f"{controller} ({type(node.stack.inner).__name__}), {n} {'real-time' if realtime else 'lockstep'} cycles, load {os.getloadavg()[0]:.2f}; "
           f"loop thread CPU {t_cpu / n * 1e6:.1f} us per cycle; the run's compute p50/p99 "
           f"{res.timing.compute_p50_us:.1f} / {res.timing.compute_p99_us:.1f} us")
+    tm = res.timing
+    margin = getattr(getattr(pacers[0], "loop", None), "margin", None) if pacers else None
+    if realtime:
+        print(f"timing: wake-up lateness p50/p99 {tm.lateness_p50_us:.1f} / {tm.lateness_p99_us:.1f} us, period error "
+              f"p50/p99 {tm.period_error_p50_us:.1f} / {tm.period_error_p99_us:.1f} us, overruns {tm.overruns}"
+              + (f"; spin margin at the end {margin * 1e6:.1f} us" if margin is not None else ""))
     tree = {k: (c1[k] - c0[k]) / n * 1e6 for k in pids}
     print("process CPU per cycle, us (= cores x 1000 at 1 kHz, before the real-time pacer's spin): "
           + ", ".join(f"{k} {v:.1f}" for k, v in tree.items()) + f"; tree {sum(tree.values()):.1f}")
     if profile:
         s = io.StringIO()
-        pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(profile)
+        pstats.Stats(pr, stream=s).sort_stats(os.environ.get("PROFILE_SORT", "tottime")).print_stats(profile)
         print("\n".join(line[:150] for line in s.getvalue().splitlines() if line.strip()))
         return
     print(f"{'stage':8s} {'calls/cycle':>11s} {'p50 us':>8s} {'p99 us':>8s} {'us/cycle':>9s}")
     total = 0.0
-    for st in STAGES:
+    for st in STAGES + SUBSTAGES:
+        if not acc[st]:
+            continue
         a = np.array(acc[st], dtype=float) / 1e3
         per = a.sum() / n
-        total += per
+        total += per if st in STAGES else 0.0
         print(f"{st:8s} {len(a) / n:11.2f} {np.percentile(a, 50):8.1f} {np.percentile(a, 99):8.1f} {per:9.1f}")
     print(f"{'sum':8s} {'':11s} {'':8s} {'':8s} {total:9.1f}   (the rest of the loop thread: "
           f"{t_cpu / n * 1e6 - total:.1f} us per cycle)")
@@ -143,9 +179,13 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--controller", default="nnasmc-robust")
     ap.add_argument("--control", choices=("auto", "python"), default="auto")
+    ap.add_argument("--realtime", action="store_true",
+                    help="pace on the clock at 1 kHz (the emulator in real time too) instead of lockstep")
+    ap.add_argument("--fixed-spin", action="store_true",
+                    help="--realtime: spin the whole spin_s before each deadline (the margin not learned)")
     ap.add_argument("--cprofile", type=int, default=0, metavar="N", help="cProfile the loop instead, top N by own time")
     a = ap.parse_args()
-    run(a.seconds, a.controller, a.control, a.cprofile)
+    run(a.seconds, a.controller, a.control, a.cprofile, a.realtime, a.fixed_spin)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,13 @@ Measured on a 2-vCPU VM (docs/performance.md): an absolute-deadline `time.sleep`
 the median and 180 us at p99; sleeping to deadline - 200 us and spinning the rest gives ~0.1 us at the
 median. Most of that lateness is the kernel's default 50 us timer slack: `start()` sets the thread's
 slack to 1 ns (sched.set_timer_slack), after which a plain sleep wakes 15 / 33 us late at p50 / p99,
-so a 50 us spin suffices (5 % of a core at 1 kHz instead of 20 %). Deadlines are k * period from the start, so the
+so a 50 us spin suffices (5 % of a core at 1 kHz instead of 20 %). With `adaptive_spin` the loop learns how late
+its own sleeps wake (the overshoot, measured each wake-up) and sleeps to deadline - margin, where margin is the
+5th largest overshoot of the last 1000 sleeps + 5 us (at least 10 us, at most `spin_s`): a sleep that wakes
+later than the margin is rarer than 1 in 200, so the p99 lateness is what a fixed spin_s gives, and where the
+timer is good (SCHED_FIFO: 12 / 24 us at p50 / p99 here) the spin is ~15 us instead of ~38. Until 1000 sleeps are
+seen, and wherever the timer is worse (no FIFO, a loaded host), the margin is spin_s: no worse than without it.
+Deadlines are k * period from the start, so the
 loop never drifts. On an overrun (woken past a
 later deadline) it skips to the next future deadline, never bursts to catch up, and counts the
 deadlines it skipped.
@@ -12,18 +18,30 @@ deadlines it skipped.
 
 from __future__ import annotations
 
+import heapq
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 
+#: adaptive spin (module docstring): the window of sleeps, which of its largest overshoots sets the margin, the
+#: guard added to it, the smallest margin, and how often (in sleeps) the margin is recomputed
+ADAPT_WINDOW, ADAPT_RANK, ADAPT_GUARD_S, ADAPT_MIN_S, ADAPT_EVERY = 1000, 5, 5e-6, 10e-6, 100
+
+
 class RateLoop:
-    def __init__(self, period_s: float, spin_s: float = 200e-6, clock=time.perf_counter, sleep=time.sleep) -> None:
+    def __init__(self, period_s: float, spin_s: float = 200e-6, clock=time.perf_counter, sleep=time.sleep,
+                 adaptive_spin: bool = False) -> None:
         if not period_s > 0:
             raise ValueError(f"loop period must be > 0, got {period_s}")
         self.period = float(period_s)
         self.spin = max(0.0, min(float(spin_s), self.period))
+        #: how long before a deadline the loop wakes to spin: `spin`, or learned (adaptive_spin)
+        self.margin = self.spin
+        self.adaptive = bool(adaptive_spin) and self.spin > ADAPT_MIN_S
+        self._over: list[float] = []  # the latest ADAPT_WINDOW sleep overshoots (s), a ring
+        self._over_n = 0
         self.clock = clock
         self.sleep = sleep
         self.t0 = 0.0
@@ -40,6 +58,19 @@ class RateLoop:
         self.t0 = self.clock() if t0 is None else t0
         self.k = 0
         return self.t0
+
+    def _learn(self, overshoot_s: float) -> None:
+        """One sleep's overshoot; every ADAPT_EVERY sleeps (once the window is full) the margin is set again."""
+        over, n = self._over, self._over_n
+        if len(over) < ADAPT_WINDOW:
+            over.append(overshoot_s)
+        else:
+            over[n % ADAPT_WINDOW] = overshoot_s
+        n += 1
+        self._over_n = n
+        if n >= ADAPT_WINDOW and n % ADAPT_EVERY == 0:
+            q = heapq.nlargest(ADAPT_RANK, over)[-1]
+            self.margin = min(self.spin, max(ADAPT_MIN_S, q + ADAPT_GUARD_S))
 
     def deadline(self, k: int | None = None) -> float:
         return self.t0 + (self.k if k is None else k) * self.period
@@ -59,9 +90,11 @@ class RateLoop:
             self.overruns += 1
             target = self.t0 + self.k * period
         else:
-            remaining = target - now - self.spin
+            remaining = target - now - self.margin
             if remaining > 0:
                 self.sleep(remaining)
+                if self.adaptive:
+                    self._learn(clock() - now - remaining)
             while clock() < target:
                 pass
         k = self.k

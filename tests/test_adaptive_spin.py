@@ -1,0 +1,71 @@
+"""RateLoop's adaptive spin (realtime/loop.py): the margin before each deadline learned from the loop's own sleeps.
+A deterministic fake clock whose sleeps wake a chosen time late: no wall clock, so the fast lane runs it."""
+
+import pytest
+
+from mwov_hil.realtime.loop import RateLoop
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        self.t += 1e-7  # every clock read costs a little, so spins terminate
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+class OvershootClock(FakeClock):
+    """A sleep wakes `late(i)` seconds after it was asked to (the i-th sleep)."""
+
+    def __init__(self, late) -> None:
+        super().__init__()
+        self.late, self.i = late, 0
+
+    def sleep(self, s: float) -> None:
+        self.t += s + self.late(self.i)
+        self.i += 1
+
+
+def _run(loop: RateLoop, c: FakeClock, n: int) -> list[float]:
+    loop.start()
+    out = []
+    for _ in range(n):
+        out.append(loop.wait()[1])
+        c.t += 3e-4  # work
+    return out
+
+
+def test_adaptive_spin_learns_the_timers_overshoot_and_keeps_every_deadline():
+    c = OvershootClock(lambda i: 12e-6)
+    loop = RateLoop(1e-3, spin_s=50e-6, clock=c, sleep=c.sleep, adaptive_spin=True)
+    late = _run(loop, c, 999)
+    assert loop.margin == 50e-6  # until a window of sleeps is seen: the fixed spin
+    late += _run(loop, c, 1001)[1:]
+    assert loop.margin == pytest.approx(17e-6, abs=0.5e-6)  # 12 us + the 5 us guard: ~33 us less spinning per cycle
+    assert max(late) < 1e-6  # no deadline missed meanwhile
+
+
+def test_adaptive_spin_stays_at_spin_s_where_the_timer_is_often_late():
+    c = OvershootClock(lambda i: 80e-6 if i % 100 == 7 else 12e-6)  # 1 sleep in 100 wakes 80 us late
+    loop = RateLoop(1e-3, spin_s=50e-6, clock=c, sleep=c.sleep, adaptive_spin=True)
+    _run(loop, c, 3000)
+    assert loop.margin == 50e-6  # the 5th latest of 1000 sleeps is 80 us: never below spin_s
+
+
+def test_adaptive_spin_lets_only_the_rare_late_sleep_be_late():
+    c = OvershootClock(lambda i: 80e-6 if i % 500 == 7 else 12e-6)  # 2 sleeps in 1000 wake 80 us late
+    loop = RateLoop(1e-3, spin_s=50e-6, clock=c, sleep=c.sleep, adaptive_spin=True)
+    late = _run(loop, c, 5000)
+    assert loop.margin == pytest.approx(17e-6, abs=0.5e-6)
+    assert sum(x > 1e-6 for x in late) <= 5000 // 500 + 1  # those sleeps only: fewer than 1 cycle in 200
+
+
+def test_fixed_spin_is_the_default():
+    c = OvershootClock(lambda i: 12e-6)
+    loop = RateLoop(1e-3, spin_s=50e-6, clock=c, sleep=c.sleep)
+    _run(loop, c, 3000)
+    assert loop.margin == 50e-6 and not loop.adaptive
