@@ -16,7 +16,8 @@
 The 10-minute real-time soak is bench/soak.py (`--modes realtime`), with the stall monitor's verdict.
 
 Run: python bench/bench_bus.py [--rounds 2] [--seconds 15] [--latency-n 3000] [--parts 1,2,3]
-         [--baseline-python OTHER_CHECKOUT/.venv/bin/python]   (part 2: "before", that checkout's default)
+         [--baseline-python OTHER_CHECKOUT/.venv/bin/python]   (parts 1 and 2: "before", that checkout's loopback
+                                                                 default, in the same sitting)
          [--buses loopback]   (parts 1 and 2: only these buses)
          [--controllers nnasmc-robust,nnasmc-ripple]   (part 2: these controllers, each bus and the baseline)
 """
@@ -149,18 +150,38 @@ class _Target:
             c.stop()
 
 
-def latency(n: int, rounds: int, buses: tuple[str, ...] = BUSES) -> dict[str, np.ndarray]:
+def _baseline_latency(baseline_py: str, n: int) -> np.ndarray:
+    """Part 1's loopback round trips of another checkout: this script run by its venv's python from its directory
+    (so that its emulator is its own code), the samples handed back in a file."""
+    with tempfile.TemporaryDirectory(prefix="bench-bus-base-") as d:
+        out = Path(d) / "rt.npy"
+        cwd = str(Path(baseline_py).absolute().parents[2])
+        subprocess.run([baseline_py, str(Path(__file__).absolute()), "--parts", "1", "--buses", "loopback",
+                        "--latency-n", str(n), "--rounds", "1", "--latency-out", str(out), *RT],
+                       cwd=cwd, check=True, stdout=subprocess.DEVNULL)
+        return np.load(out)
+
+
+def latency(n: int, rounds: int, buses: tuple[str, ...] = BUSES, baseline_py: str | None = None,
+            out_path: str | None = None) -> dict[str, np.ndarray]:
+    """`baseline_py`: after each round, the same number of loopback round trips by another checkout's code (its
+    own process tree), so old and new alternate in one sitting."""
     buses = tuple(b for b in BUSES if b in buses)
     targets = {k: _Target(k) for k in buses}
     res: dict[str, list[np.ndarray]] = {k: [] for k in buses}
+    base: list[np.ndarray] = []
     try:
-        with GcPause():
-            for _ in range(rounds):
+        for _ in range(rounds):
+            with GcPause():
                 for k, t in targets.items():
                     res[k].append(t.round_trips(max(1, n // rounds)))
+            if baseline_py:
+                base.append(_baseline_latency(baseline_py, max(1, n // rounds)))
     finally:
         for t in targets.values():
             t.close()
+    if out_path:  # (a newer checkout's bench asked for our samples: it prints them)
+        np.save(out_path, np.concatenate(res["loopback"]))
     print(f"\n1. Command -> 4 feedback frames (lockstep emulator's work included), {n} round trips per bus "
           f"in {rounds} alternating blocks")
     print(f"{'bus':58s} {'p50 us':>8s} {'p99 us':>8s} {'max us':>9s}")
@@ -172,6 +193,12 @@ def latency(n: int, rounds: int, buses: tuple[str, ...] = BUSES) -> dict[str, np
         r = np.concatenate(res[k])
         out[k] = r
         print(f"{desc[k]:58s} {pct(r, 50):8.0f} {pct(r, 99):8.0f} {r.max():9.0f}")
+    if base:
+        r = np.concatenate(base)
+        out["baseline"] = r
+        label = "baseline: loopback of " + str(baseline_py)
+        print(f"{label:58.58s} {pct(r, 50):8.0f} {pct(r, 99):8.0f} {r.max():9.0f}")
+        print("   (baseline: the same round trips by the other checkout's code, its block after each of ours)")
     print("   target (loopback): p50 <= 100 us, p99 <= 300 us")
     return out
 
@@ -278,23 +305,27 @@ def trees(seconds: float, rounds: int, baseline_py: str | None = None,
     print(
         f"\n2. `mwov-hil run` at 1 kHz, {seconds:g} s x {rounds} per bus and controller in rotation (case 2, "
         "MCAP log on): CPU of each process in steady state (cores, mean), the controller's cycle compute (median "
-        "of the runs' p50 and p99)"
+        "of the runs' p50 and p99), the wake-up lateness and the period error (us, medians of the runs')"
     )
     print(f"{'bus':10s} {'controller':14s} " + " ".join(f"{r:>14s}" for r in roles)
-          + f" {'tree':>7s} {'compute p50':>12s} {'p99':>7s} {'overruns':>9s} {'holds':>6s} {'ended':>7s}")
+          + f" {'tree':>7s} {'compute p50':>12s} {'p99':>7s} {'late p50':>9s} {'p99':>7s} {'period err p99':>15s}"
+          + f" {'overruns':>9s} {'holds':>6s} {'ended':>7s}")
     for c, k in rows:
         rs = res[(c, k)]
         cpu = {r: float(np.mean([x["cpu"].get(r, 0.0) for x in rs])) for r in roles}
         tree = sum(cpu.values())
         c50 = np.median([x["summary"]["timing"]["compute_p50_us"] for x in rs])
         c99 = np.median([x["summary"]["timing"]["compute_p99_us"] for x in rs])
+        l50, l99, pe99 = (np.median([x["summary"]["timing"].get(f, float("nan")) for x in rs])
+                          for f in ("lateness_p50_us", "lateness_p99_us", "period_error_p99_us"))
         ov = sum(x["summary"]["timing"]["overruns"] for x in rs)
         holds = sum(x["summary"]["counters"]["hold_events"] for x in rs)
         ended = ",".join(sorted({x["summary"]["stopped_by"] for x in rs}))
         print(f"{k:10s} {c:14s} " + " ".join(f"{cpu[r]:14.3f}" for r in roles)
-              + f" {tree:7.3f} {c50:12.1f} {c99:7.1f} {ov:9d} {holds:6d} {ended:>7s}")
+              + f" {tree:7.3f} {c50:12.1f} {c99:7.1f} {l50:9.1f} {l99:7.1f} {pe99:15.1f}"
+              + f" {ov:9d} {holds:6d} {ended:>7s}")
     print(
-        "   targets (loopback): tree <= 0.35 cores, compute p50 <= 70 us (virtual: the emulator is a "
+        "   targets (loopback): tree <= 0.35 cores, compute p50 <= 40 us (virtual: the emulator is a "
         "thread of the controller)"
     )
     if baseline_py:
@@ -392,6 +423,7 @@ def main() -> None:
                     help="part 2 also runs the embedded default of another checkout, e.g. the one before this "
                          "change: git worktree add /tmp/before <rev> && (cd /tmp/before && python3 -m venv .venv "
                          "&& .venv/bin/pip install -q -e .) then --baseline-python /tmp/before/.venv/bin/python")
+    ap.add_argument("--latency-out", default=None, help=argparse.SUPPRESS)  # (part 1 run for a newer bench)
     ap.add_argument("--keep-going", action="store_true",
                     help="part 2: keep a run that ended with exit 1 (it held more than its budget, as on a loaded "
                          "machine): its CPU figures stand, the table's `ended` column says exit 1")
@@ -415,7 +447,8 @@ def main() -> None:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(a.rt))
             except (PermissionError, OSError) as e:
                 print(f"   (this process: SCHED_FIFO refused: {e})")
-        latency(a.latency_n, a.rounds, tuple(b for b in a.buses.split(",") if b))
+        latency(a.latency_n, a.rounds, tuple(b for b in a.buses.split(",") if b),
+                a.baseline_python if "loopback" in a.buses.split(",") else None, a.latency_out)
         if a.rt is not None:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         print(f"   uptime: {uptime()}")

@@ -1,7 +1,8 @@
 """Where the controller's 1 ms cycle goes: per-stage timers and a cProfile of the loop.
 
 A lockstep run (case 2, robust NNASMC by default) over a loopback bus with the plant emulator as a
-child process, as `mwov-hil run --lockstep` has it, with the real log writer process behind the ring.
+child process, as `mwov-hil run --lockstep` has it, with the real log writer process behind the ring;
+`--realtime`: paced on the clock at 1 kHz with the emulator on its own clock, as `mwov-hil run` has it.
 Lockstep paces on the emulator's answer, so no deadline is missed whatever the load; the stage
 times are thread CPU time of the controller's loop (time.thread_time_ns), so the emulator's work and
 the wait for it are not in them.
@@ -9,11 +10,15 @@ the wait for it are not in them.
 Stages (runtime/node.py's order): poll = the receive and decode of the cycle's frames (the wait for
 the emulator is not CPU time), read = drive.read, assess = the supervisor, step = ControlStack.step,
 write = drive.write (encode, send), record = recorder.command + cycle_row + step (the cycle row, the
-log ring). Each timer costs about 0.2 us of the stage it wraps.
+log ring). Inside poll (where the drive has them): poll.recv = FrameIO.recv (the bus, then each frame's
+bookkeeping and log record), poll.bus = the bus's batch receive alone, poll.decode = the decoder's batch
+(CRC, E2E counter, the message). Each timer costs about 0.2 us of the stage it wraps. In real time the
+rest of the loop thread is mostly the pacer: the wake-up and the spin before each deadline.
 
-Run: python bench/profile_cycle.py [--seconds 5] [--controller nnasmc-robust] [--cprofile 25]
-         [--control auto|python]
-     (another checkout's venv python runs it on that checkout: OTHER/.venv/bin/python bench/profile_cycle.py)
+Run: python bench/profile_cycle.py [--seconds 5] [--controller nnasmc-robust] [--realtime [--fixed-spin]]
+         [--cprofile 25 [--sort cumulative]] [--cprofile-emulator OUT.prof] [--control auto|python]
+     (another checkout: cd OTHER && OTHER/.venv/bin/python THIS/bench/profile_cycle.py ..., from OTHER's directory
+     so that its emulator, `python -m plant_emulator`, is its own code too)
 """
 
 from __future__ import annotations
@@ -72,10 +77,10 @@ def cpu_s(pid: int) -> float:
 
 
 def run(seconds: float, controller: str, control: str, profile: int, realtime: bool = False,
-        fixed_spin: bool = False) -> None:
+        fixed_spin: bool = False, sort: str = "tottime", emu_profile: str | None = None) -> None:
     sc = dataclasses.replace(load_scenario("case2"), duration_s=seconds)
     spec = embedded_bus_spec()
-    prof_emu = ["-m", "cProfile", "-o", os.environ["PROFILE_EMU"]] if os.environ.get("PROFILE_EMU") else []
+    prof_emu = ["-m", "cProfile", "-o", emu_profile] if emu_profile else []
     emu = Child("emu", [PY, *prof_emu, "-m", "plant_emulator", *spec.to_args(), "--scenario", "case2",
                  *([] if realtime else ["--lockstep"]), "-q"],
                 r"plant-emulator: ready", echo_stderr=False)
@@ -124,12 +129,6 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
         t_cpu = time.thread_time()
         assert emu.proc is not None
         pids = {"controller": os.getpid(), "plant emulator": emu.proc.pid, "log writer": sink.proc.pid}
-        if os.environ.get("PIN"):  # experiment: controller on one CPU, the rest on the other
-            a, b = (int(x) for x in os.environ["PIN"].split(","))
-            os.sched_setaffinity(0, {a})
-            for p in (emu.proc.pid, sink.proc.pid):
-                for t in os.listdir(f"/proc/{p}/task"):
-                    os.sched_setaffinity(int(t), {b})
         c0 = {k: cpu_s(p) for k, p in pids.items()}
         if profile:
             pr.enable()
@@ -144,7 +143,8 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
         emu.stop()
         sink.close()
     n = res.n_cycles
-    print(f"{controller} ({type(node.stack.inner).__name__}), {n} {'real-time' if realtime else 'lockstep'} cycles, load {os.getloadavg()[0]:.2f}; "
+    mode = "real-time" if realtime else "lockstep"
+    print(f"{controller} ({type(node.stack.inner).__name__}), {n} {mode} cycles, load {os.getloadavg()[0]:.2f}; "
           f"loop thread CPU {t_cpu / n * 1e6:.1f} us per cycle; the run's compute p50/p99 "
           f"{res.timing.compute_p50_us:.1f} / {res.timing.compute_p99_us:.1f} us")
     tm = res.timing
@@ -158,7 +158,7 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
           + ", ".join(f"{k} {v:.1f}" for k, v in tree.items()) + f"; tree {sum(tree.values()):.1f}")
     if profile:
         s = io.StringIO()
-        pstats.Stats(pr, stream=s).sort_stats(os.environ.get("PROFILE_SORT", "tottime")).print_stats(profile)
+        pstats.Stats(pr, stream=s).sort_stats(sort).print_stats(profile)
         print("\n".join(line[:150] for line in s.getvalue().splitlines() if line.strip()))
         return
     print(f"{'stage':8s} {'calls/cycle':>11s} {'p50 us':>8s} {'p99 us':>8s} {'us/cycle':>9s}")
@@ -183,9 +183,12 @@ def main() -> None:
                     help="pace on the clock at 1 kHz (the emulator in real time too) instead of lockstep")
     ap.add_argument("--fixed-spin", action="store_true",
                     help="--realtime: spin the whole spin_s before each deadline (the margin not learned)")
+    ap.add_argument("--sort", default="tottime", help="--cprofile: the order (tottime, cumulative, ...)")
+    ap.add_argument("--cprofile-emulator", default=None, metavar="OUT",
+                    help="also run the emulator under cProfile, its stats to OUT (read them with pstats)")
     ap.add_argument("--cprofile", type=int, default=0, metavar="N", help="cProfile the loop instead, top N by own time")
     a = ap.parse_args()
-    run(a.seconds, a.controller, a.control, a.cprofile, a.realtime, a.fixed_spin)
+    run(a.seconds, a.controller, a.control, a.cprofile, a.realtime, a.fixed_spin, a.sort, a.cprofile_emulator)
 
 
 if __name__ == "__main__":
