@@ -76,6 +76,21 @@ def cpu_s(pid: int) -> float:
     return (int(v[11]) + int(v[12])) / HZ
 
 
+def switches(pid: int) -> int:
+    """Context switches of every thread of a process, voluntary (a sleep or wait that blocked: a wake-up
+    later) and not (preempted), from /proc."""
+    n = 0
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{t}/status") as f:
+                for line in f:
+                    if "ctxt_switches" in line:
+                        n += int(line.split()[-1])
+        except OSError:  # (a thread that ended)
+            pass
+    return n
+
+
 def run(seconds: float, controller: str, control: str, profile: int, realtime: bool = False,
         fixed_spin: bool = False, sort: str = "tottime", emu_profile: str | None = None) -> None:
     sc = dataclasses.replace(load_scenario("case2"), duration_s=seconds)
@@ -130,6 +145,7 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
         assert emu.proc is not None
         pids = {"controller": os.getpid(), "plant emulator": emu.proc.pid, "log writer": sink.proc.pid}
         c0 = {k: cpu_s(p) for k, p in pids.items()}
+        w0 = {k: switches(p) for k, p in pids.items()}
         if profile:
             pr.enable()
         res = node.run()
@@ -137,6 +153,7 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
             pr.disable()
         t_cpu = time.thread_time() - t_cpu
         c1 = {k: cpu_s(p) for k, p in pids.items()}
+        w1 = {k: switches(p) for k, p in pids.items()}
     finally:
         node.shutdown()
         bus.shutdown()
@@ -156,6 +173,8 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
     tree = {k: (c1[k] - c0[k]) / n * 1e6 for k in pids}
     print("process CPU per cycle, us (= cores x 1000 at 1 kHz, before the real-time pacer's spin): "
           + ", ".join(f"{k} {v:.1f}" for k, v in tree.items()) + f"; tree {sum(tree.values()):.1f}")
+    print("context switches (wake-ups) per cycle, every thread: "
+          + ", ".join(f"{k} {(w1[k] - w0[k]) / n:.2f}" for k in pids))
     if profile:
         s = io.StringIO()
         pstats.Stats(pr, stream=s).sort_stats(sort).print_stats(profile)

@@ -245,3 +245,29 @@ def test_docs_show_the_schemas_the_code_builds():
     assert schemas.proto_text() in doc
     for topic in ch.CHANNELS:
         assert f"`{topic}`" in doc
+
+
+def test_a_batch_producers_writer_sleeps_until_woken_yet_keeps_its_flush_and_every_record(tmp_path):
+    """idle_s (the log writer process): the idle thread waits for wake(), the next flush or idle_s. With idle_s
+    far longer than the flush interval, the first chunk still reaches the file at the flush (not after idle_s),
+    and every record is written, whether or not the last batch was announced."""
+    import os
+    import time as _time
+
+    log = open_run_log(tmp_path, "case2", "nnasmc", mode="hil", config={}, attachments={}, idle_s=10.0,
+                       flush_interval_s=0.05)
+    with pytest.raises(LogError):
+        open_run_log(tmp_path, "case2", "nnasmc", mode="hil", config={}, attachments={}, idle_s=0.0)
+    for k in range(200):
+        log.cycle(k * 1_000_000, cycle_values(k))
+    log.wake()
+    size0 = os.path.getsize(log.path)
+    deadline = _time.monotonic() + 5.0  # (a writer that slept idle_s would not flush before 10 s)
+    while os.path.getsize(log.path) == size0 and _time.monotonic() < deadline:
+        _time.sleep(0.01)
+    assert os.path.getsize(log.path) > size0  # the chunk closed at the flush
+    for k in range(200, 300):  # the last batch without wake(): close() still writes it
+        log.cycle(k * 1_000_000, cycle_values(k))
+    res = log.close()
+    assert res.error is None and res.dropped == 0
+    assert res.counts[ch.CONTROL] == 300 and load_run(res.path).counts[ch.CONTROL] == 300

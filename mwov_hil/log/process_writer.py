@@ -71,6 +71,11 @@ def drain(ring: Ring, log, limit: int = 20_000) -> int:
     return len(recs)
 
 
+#: how often the ring is drained: ~200 records at 1 kHz per wake-up (the ring holds ~3 s); a SIGKILL of this
+#: process loses at most this plus the open chunk (the flush interval, 50 ms): docs/logging.md's ~100 ms
+DRAIN_S = 0.02
+
+
 def main() -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the controller decides when the log closes
     from mwov_hil.log.parts import SplitPolicy
@@ -97,7 +102,7 @@ def main() -> int:
         log = open_run_log(Path(req["log_dir"]), req["scenario"], req["controller"], mode=req["mode"],
                            config=req["config"], has_nn=req.get("has_nn"), live=live, split=split,
                            attachments={k: base64.b64decode(v) for k, v in req["attachments"].items()},
-                           foxglove=fox, ros2=bool(req.get("ros2")))
+                           foxglove=fox, ros2=bool(req.get("ros2")), idle_s=DRAIN_S * 5)
     except (LogError, OSError, ValueError) as e:
         if fox is not None:
             fox.close()
@@ -110,6 +115,8 @@ def main() -> int:
     # them: records move on only as fast as the file writer's queue has room, so that queue never drops.
     while True:
         n = drain(ring, log, min(20_000, log.room()))
+        if n:
+            log.wake()
         if select.select([sys.stdin], [], [], 0)[0]:
             line = sys.stdin.readline()
             if not line:  # the controller closed the pipe without saying close: it died
@@ -121,12 +128,15 @@ def main() -> int:
         if os.getppid() != parent:  # the controller was killed: finish what it handed us
             break
         if n < 1000:
-            # Wake every 10 ms: ~80 records per wake-up at 1 kHz amortise the per-wake cost (the ring
-            # holds ~4 s; RunLogger's own thread still flushes the file every <= 100 ms).
-            time.sleep(0.01)
+            # Wake every DRAIN_S: ~200 records per wake-up at 1 kHz amortise the per-wake cost, and the writer
+            # thread wakes once per drain (wake()) or at its flush, not every 5 ms
+            time.sleep(DRAIN_S)
     while ring.backlog:  # finish what was handed over; wait for the writer thread rather than drop
-        if not drain(ring, log, min(20_000, log.room())):
+        if drain(ring, log, min(20_000, log.room())):
+            log.wake()
+        else:
             time.sleep(0.001)
+    log.wake()
     ring_dropped = max(ring_dropped, ring.dropped)
     if ring_dropped:
         log.event(time.time_ns(), "warning", f"log ring full: {ring_dropped} record(s) dropped by the control loop")

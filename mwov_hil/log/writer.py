@@ -134,31 +134,48 @@ def open_run_log(log_dir: Path, scenario: str, controller: str, *, mode: str, co
                  attachments: dict[str, bytes], has_nn: bool | None = None, max_queue: int = DEFAULT_MAX_QUEUE,
                  flush_interval_s: float = DEFAULT_FLUSH_S, live: "RerunLive | None" = None,
                  start_ns: int | None = None, split: SplitPolicy | None = None,
-                 foxglove: "FoxgloveLive | None" = None, ros2: bool = False) -> "RunLogger":
+                 foxglove: "FoxgloveLive | None" = None, ros2: bool = False,
+                 idle_s: float | None = None) -> "RunLogger":
     """Create `log_dir/<UTC>_<scenario>_<controller>.mcap` and start its writer thread.
 
     `has_nn` (does the controller have a network, i.e. is its nn_active column meaningful) defaults
     to `config["has_nn"]`, else to the controller's name. `live` streams the cycles to Rerun from the
     writer thread. `split` writes a directory of parts instead (log/parts.py). `foxglove` gets every
     message written (a live Foxglove server, foxglove_live.py). `ros2` also writes the ROS 2 channels
-    (ros2_live.py). Raises LogError for a bad mode or an
+    (ros2_live.py). `idle_s`: see RunLogger. Raises LogError for a bad mode or an
     unwritable directory.
     """
+    _check_idle(idle_s)  # (before the file exists)
     start = time.time_ns() if start_ns is None else int(start_ns)
     rf = start_run_file(log_dir, scenario, controller, mode=mode, config=config, attachments=attachments,
                         has_nn=has_nn, start_ns=start, split=split, ros2=ros2)
     return RunLogger(rf, max_queue=max_queue, flush_interval_s=flush_interval_s, live=live, split=split,
-                     foxglove=foxglove)
+                     foxglove=foxglove, idle_s=idle_s)
+
+
+def _check_idle(idle_s: float | None) -> float | None:
+    if idle_s is not None and not (isinstance(idle_s, (int, float)) and 0 < idle_s <= 10):
+        raise LogError(f"idle_s must be in (0, 10] s, got {idle_s!r}")
+    return None if idle_s is None else float(idle_s)
 
 
 class RunLogger:
-    """See the module docstring. Create with `open_run_log`."""
+    """See the module docstring. Create with `open_run_log`.
+
+    :param idle_s: None (default): an idle writer thread looks at the queue every 5 ms, for producers that log
+        record by record (a control thread must not pay a wake-up call per record). A number: the producer hands
+        records in batches and calls `wake()` after each; the idle thread sleeps until woken, the next flush or
+        `idle_s`, whichever comes first, instead of 200 wake-ups a second (the log writer process, which drains
+        the control loop's ring every 20 ms)."""
 
     def __init__(self, run_file: RunFile, *, max_queue: int = DEFAULT_MAX_QUEUE,
                  flush_interval_s: float = DEFAULT_FLUSH_S, live: "RerunLive | None" = None,
-                 split: SplitPolicy | None = None, foxglove: "FoxgloveLive | None" = None) -> None:
+                 split: SplitPolicy | None = None, foxglove: "FoxgloveLive | None" = None,
+                 idle_s: float | None = None) -> None:
         if max_queue < 1:
             raise LogError(f"max_queue must be >= 1, got {max_queue}")
+        self._idle_s = _check_idle(idle_s)
+        self._wake = threading.Event()
         self.split = split if split is not None and split.active else None
         #: the run: its file, or the directory of a split run's parts
         self.path: Path = run_file.path.parent if self.split else run_file.path
@@ -265,6 +282,11 @@ class RunLogger:
     def dropped(self) -> int:
         """Drops counted by the writer thread at its last flush (exact after close())."""
         return self._result.dropped if self._result is not None else self._dropped_seen
+
+    def wake(self) -> None:
+        """Records were handed over (with `idle_s`): the writer thread takes them now. Not from a signal handler
+        (an Event's lock); close() needs no wake-up, the idle thread looks again within `idle_s` or the flush."""
+        self._wake.set()
 
     def close(self, timeout_s: float = 30.0) -> LogSummary:
         """Drain, write the summary metadata and footer, stop the thread. Idempotent."""
@@ -459,7 +481,11 @@ class RunLogger:
             if stopping and not q:
                 break
             if not q:
-                time.sleep(_POLL_S)
+                if self._idle_s is None:
+                    time.sleep(_POLL_S)
+                else:  # (a wake() between the wait and the clear is not lost: its records are queued before it)
+                    self._wake.wait(min(self._idle_s, max(next_flush - mono(), 0.0)))
+                    self._wake.clear()
         return failed
 
     def _note(self, f: RunFile, level: str, message: str, **fields: Any) -> None:
