@@ -169,7 +169,8 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
     if realtime:
         print(f"timing: wake-up lateness p50/p99 {tm.lateness_p50_us:.1f} / {tm.lateness_p99_us:.1f} us, period error "
               f"p50/p99 {tm.period_error_p50_us:.1f} / {tm.period_error_p99_us:.1f} us, overruns {tm.overruns}"
-              + (f"; spin margin at the end {margin * 1e6:.1f} us" if margin is not None else ""))
+              + (f"; spin margin at the end {margin * 1e6:.1f} us, set lower than spin_s "
+                 f"{getattr(pacers[0].loop, 'lowered', 0)} times" if margin is not None else ""))
     tree = {k: (c1[k] - c0[k]) / n * 1e6 for k in pids}
     print("process CPU per cycle, us (= cores x 1000 at 1 kHz, before the real-time pacer's spin): "
           + ", ".join(f"{k} {v:.1f}" for k, v in tree.items()) + f"; tree {sum(tree.values()):.1f}")

@@ -6,10 +6,12 @@ median. Most of that lateness is the kernel's default 50 us timer slack: `start(
 slack to 1 ns (sched.set_timer_slack), after which a plain sleep wakes 15 / 33 us late at p50 / p99,
 so a 50 us spin suffices (5 % of a core at 1 kHz instead of 20 %). With `adaptive_spin` the loop learns how late
 its own sleeps wake (the overshoot, measured each wake-up) and sleeps to deadline - margin, where margin is the
-5th largest overshoot of the last 1000 sleeps + 5 us (at least 10 us, at most `spin_s`): a sleep that wakes
-later than the margin is rarer than 1 in 200, so the p99 lateness is what a fixed spin_s gives, and where the
-timer is good (SCHED_FIFO: 12 / 24 us at p50 / p99 here) the spin is ~15 us instead of ~38. Until 1000 sleeps are
-seen, and wherever the timer is worse (no FIFO, a loaded host), the margin is spin_s: no worse than without it.
+5th largest overshoot of the last 1000 sleeps + 5 us (at least 10 us, at most `spin_s`). A sleep that wakes
+later than margin - 5 us puts the margin back to spin_s at once and holds it there for the next 1000 sleeps:
+the timer's lateness comes in bursts (another process's load), and a margin lowered for a quiet spell would
+otherwise make the burst's cycles late until the window caught up (measured: lateness p99 3 -> 140 us). Where
+the timer is good (SCHED_FIFO, quiet: 12 / 24 us at p50 / p99 here) the spin is ~15 us instead of ~38; until
+1000 sleeps are seen, and wherever the timer is worse, the margin is spin_s: no worse than without it.
 Deadlines are k * period from the start, so the
 loop never drifts. On an overrun (woken past a
 later deadline) it skips to the next future deadline, never bursts to catch up, and counts the
@@ -42,6 +44,9 @@ class RateLoop:
         self.adaptive = bool(adaptive_spin) and self.spin > ADAPT_MIN_S
         self._over: list[float] = []  # the latest ADAPT_WINDOW sleep overshoots (s), a ring
         self._over_n = 0
+        self._hold_until = ADAPT_WINDOW  # no margin below spin_s before this many sleeps
+        self._due = False
+        self.lowered = 0  # times the margin was set below spin_s (adaptive_spin)
         self.clock = clock
         self.sleep = sleep
         self.t0 = 0.0
@@ -68,9 +73,20 @@ class RateLoop:
             over[n % ADAPT_WINDOW] = overshoot_s
         n += 1
         self._over_n = n
-        if n >= ADAPT_WINDOW and n % ADAPT_EVERY == 0:
-            q = heapq.nlargest(ADAPT_RANK, over)[-1]
+        if overshoot_s + ADAPT_GUARD_S > self.margin and self.margin < self.spin:
+            # late, or nearly: the timer got worse (load came back); the full spin at once, and for a whole
+            # window of sleeps, so that a burst of late wake-ups costs one late cycle, not a hundred
+            self.margin = self.spin
+            self._hold_until = n + ADAPT_WINDOW
+        elif n >= self._hold_until and n % ADAPT_EVERY == 0:
+            self._due = True  # (worked out at the next wait's start, in the slack, not between wake-up and deadline)
+
+    def _relearn(self) -> None:
+        self._due = False
+        if self._over_n >= self._hold_until:  # (no late sleep since it was asked for)
+            q = heapq.nlargest(ADAPT_RANK, self._over)[-1]
             self.margin = min(self.spin, max(ADAPT_MIN_S, q + ADAPT_GUARD_S))
+            self.lowered += self.margin < self.spin
 
     def deadline(self, k: int | None = None) -> float:
         return self.t0 + (self.k if k is None else k) * self.period
@@ -78,6 +94,8 @@ class RateLoop:
     def wait(self) -> tuple[int, float]:
         """Wait for the next deadline. Returns (cycle index k, lateness in s of this wake-up)."""
         clock, period = self.clock, self.period
+        if self._due:
+            self._relearn()
         target = self.t0 + self.k * period
         now = clock()
         self.last_skipped = 0
