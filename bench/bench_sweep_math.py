@@ -112,6 +112,13 @@ def command(spec: Path, out: Path, workers: int, math_: str | None, python: str 
     return {"wall_s": wall, "cpu_s": cpu, "out": out}
 
 
+def member_steps(out: Path) -> int:
+    """Simulated control periods of every run of a sweep's output (the `samples` metric summed)."""
+    import pyarrow.parquet as pq
+
+    return int(sum(pq.read_table(out / "runs.parquet", columns=["samples"]).column("samples").to_pylist()))
+
+
 def per_min(runs: int, duration: float, wall: float) -> float:
     return runs * duration / 30.0 / wall * 60.0
 
@@ -327,6 +334,18 @@ def main() -> None:
                 line += f" {rates['exact'] / rates['old exact']:10.2f}"
             print(line)
         print("  (targets, 1,000 runs of 30 s, whole command: exact >= 3,000/min, fast >= 6,000/min)")
+        print(f"\nWhere the wall goes (median round): CPU of the command and its workers per simulated member-step, "
+              f"and the core-seconds ({a.workers} x wall - CPU) no process of the command used (start-up and figures "
+              "on one core, the last chunks' tail, other load):")
+        for n, _d in sizes:
+            cells = []
+            for name, _, _ in variants:
+                rs = res[(name, n)]
+                w = statistics.median(r["wall_s"] for r in rs)
+                c = statistics.median(r["cpu_s"] for r in rs)
+                ms = member_steps(dirs[(name, n)])
+                cells.append(f"{name} {c / ms * 1e6:.2f} us/step, idle {a.workers * w - c:5.1f} core-s")
+            print(f"  {n:6d} runs: " + " | ".join(cells))
         if len(a.maths) < 2:
             print(f"\nload after: {load()}")
             return
