@@ -1,7 +1,8 @@
 """Where the controller's 1 ms cycle goes: per-stage timers and a cProfile of the loop.
 
 A lockstep run (case 2, robust NNASMC by default) over a loopback bus with the plant emulator as a
-child process, as `mwov-hil run --lockstep` has it, with the real log writer process behind the ring.
+child process, as `mwov-hil run --lockstep` has it, with the real log writer process behind the ring;
+`--realtime`: paced on the clock at 1 kHz with the emulator on its own clock, as `mwov-hil run` has it.
 Lockstep paces on the emulator's answer, so no deadline is missed whatever the load; the stage
 times are thread CPU time of the controller's loop (time.thread_time_ns), so the emulator's work and
 the wait for it are not in them.
@@ -9,11 +10,15 @@ the wait for it are not in them.
 Stages (runtime/node.py's order): poll = the receive and decode of the cycle's frames (the wait for
 the emulator is not CPU time), read = drive.read, assess = the supervisor, step = ControlStack.step,
 write = drive.write (encode, send), record = recorder.command + cycle_row + step (the cycle row, the
-log ring). Each timer costs about 0.2 us of the stage it wraps.
+log ring). Inside poll (where the drive has them): poll.recv = FrameIO.recv (the bus, then each frame's
+bookkeeping and log record), poll.bus = the bus's batch receive alone, poll.decode = the decoder's batch
+(CRC, E2E counter, the message). Each timer costs about 0.2 us of the stage it wraps. In real time the
+rest of the loop thread is mostly the pacer: the wake-up and the spin before each deadline.
 
-Run: python bench/profile_cycle.py [--seconds 5] [--controller nnasmc-robust] [--cprofile 25]
-         [--control auto|python]
-     (another checkout's venv python runs it on that checkout: OTHER/.venv/bin/python bench/profile_cycle.py)
+Run: python bench/profile_cycle.py [--seconds 5] [--controller nnasmc-robust] [--realtime [--fixed-spin]]
+         [--cprofile 25 [--sort cumulative]] [--cprofile-emulator OUT.prof] [--control auto|python]
+     (another checkout: cd OTHER && OTHER/.venv/bin/python THIS/bench/profile_cycle.py ..., from OTHER's directory
+     so that its emulator, `python -m plant_emulator`, is its own code too)
 """
 
 from __future__ import annotations
@@ -43,6 +48,8 @@ from mwov_hil.scenarios import load_scenario
 
 PY = sys.executable
 STAGES = ("poll", "read", "assess", "step", "write", "record")
+#: inside poll (where the drive has them): the bus receive + log of each frame, and the decode + checks
+SUBSTAGES = ("poll.recv", "poll.bus", "poll.decode")
 
 
 def _timed(acc: dict[str, list[int]], stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -69,22 +76,57 @@ def cpu_s(pid: int) -> float:
     return (int(v[11]) + int(v[12])) / HZ
 
 
-def run(seconds: float, controller: str, control: str, profile: int) -> None:
+def switches(pid: int) -> int:
+    """Context switches of every thread of a process, voluntary (a sleep or wait that blocked: a wake-up
+    later) and not (preempted), from /proc."""
+    n = 0
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{t}/status") as f:
+                for line in f:
+                    if "ctxt_switches" in line:
+                        n += int(line.split()[-1])
+        except OSError:  # (a thread that ended)
+            pass
+    return n
+
+
+def run(seconds: float, controller: str, control: str, profile: int, realtime: bool = False,
+        fixed_spin: bool = False, sort: str = "tottime", emu_profile: str | None = None) -> None:
     sc = dataclasses.replace(load_scenario("case2"), duration_s=seconds)
     spec = embedded_bus_spec()
-    emu = Child("emu", [PY, "-m", "plant_emulator", *spec.to_args(), "--scenario", "case2", "--lockstep", "-q"],
+    prof_emu = ["-m", "cProfile", "-o", emu_profile] if emu_profile else []
+    emu = Child("emu", [PY, *prof_emu, "-m", "plant_emulator", *spec.to_args(), "--scenario", "case2",
+                 *([] if realtime else ["--lockstep"]), "-q"],
                 r"plant-emulator: ready", echo_stderr=False)
     emu.start()
     bus: can.BusABC = open_bus(spec)
     sink = open_process_run_log(Path(tempfile.mkdtemp(prefix="profile-cycle-")), "case2", controller,
-                                mode="hil-lockstep", config={}, attachments={})
+                                mode="hil" if realtime else "hil-lockstep", config={}, attachments={})
     kw: dict[str, Any] = {} if control == "auto" else {"control": control}  # (auto: also a checkout without it)
-    node = make_node(bus, sc, controller, node=NodeConfig(lockstep=True), sink=sink,
+    ncfg: dict[str, Any] = {"lockstep": not realtime}
+    if "adaptive_spin" in {f.name for f in dataclasses.fields(NodeConfig)}:  # (an older checkout has no such field)
+        ncfg["adaptive_spin"] = not fixed_spin
+    node = make_node(bus, sc, controller, node=NodeConfig(**ncfg), sink=sink,
                      on_event=lambda level, text: print(f"  {level}: {text}", file=sys.stderr), **kw)
-    acc: dict[str, list[int]] = {s: [] for s in STAGES}
+    acc: dict[str, list[int]] = {s: [] for s in STAGES + SUBSTAGES}
+    pacers: list[Any] = []
+    make_pacer = node._pacer
+
+    def keep_pacer() -> Any:
+        pacers.append(make_pacer())
+        return pacers[-1]
+
+    node._pacer = keep_pacer  # type: ignore[method-assign]
     d, rec, sup = node.drive, node.rec, node.sup
     if not profile:
         d.poll = _timed(acc, "poll", d.poll)  # type: ignore[method-assign]
+        io_, dec = getattr(d, "io", None), getattr(d, "decoder", None)
+        if io_ is not None and dec is not None and hasattr(dec, "decode_batch"):
+            io_.recv = _timed(acc, "poll.recv", io_.recv)
+            if getattr(io_, "_batch", None) is not None:
+                io_._batch = _timed(acc, "poll.bus", io_._batch)
+            dec.decode_batch = _timed(acc, "poll.decode", dec.decode_batch)
         d.read = _timed(acc, "read", d.read)  # type: ignore[method-assign]
         d.write = _timed(acc, "write", d.write)  # type: ignore[method-assign]
         sup.assess = _timed(acc, "assess", sup.assess)  # type: ignore[method-assign]
@@ -103,6 +145,7 @@ def run(seconds: float, controller: str, control: str, profile: int) -> None:
         assert emu.proc is not None
         pids = {"controller": os.getpid(), "plant emulator": emu.proc.pid, "log writer": sink.proc.pid}
         c0 = {k: cpu_s(p) for k, p in pids.items()}
+        w0 = {k: switches(p) for k, p in pids.items()}
         if profile:
             pr.enable()
         res = node.run()
@@ -110,29 +153,41 @@ def run(seconds: float, controller: str, control: str, profile: int) -> None:
             pr.disable()
         t_cpu = time.thread_time() - t_cpu
         c1 = {k: cpu_s(p) for k, p in pids.items()}
+        w1 = {k: switches(p) for k, p in pids.items()}
     finally:
         node.shutdown()
         bus.shutdown()
         emu.stop()
         sink.close()
     n = res.n_cycles
-    print(f"{controller} ({type(node.stack.inner).__name__}), {n} lockstep cycles, load {os.getloadavg()[0]:.2f}; "
+    mode = "real-time" if realtime else "lockstep"
+    print(f"{controller} ({type(node.stack.inner).__name__}), {n} {mode} cycles, load {os.getloadavg()[0]:.2f}; "
           f"loop thread CPU {t_cpu / n * 1e6:.1f} us per cycle; the run's compute p50/p99 "
           f"{res.timing.compute_p50_us:.1f} / {res.timing.compute_p99_us:.1f} us")
+    tm = res.timing
+    margin = getattr(getattr(pacers[0], "loop", None), "margin", None) if pacers else None
+    if realtime:
+        print(f"timing: wake-up lateness p50/p99 {tm.lateness_p50_us:.1f} / {tm.lateness_p99_us:.1f} us, period error "
+              f"p50/p99 {tm.period_error_p50_us:.1f} / {tm.period_error_p99_us:.1f} us, overruns {tm.overruns}"
+              + (f"; spin margin at the end {margin * 1e6:.1f} us" if margin is not None else ""))
     tree = {k: (c1[k] - c0[k]) / n * 1e6 for k in pids}
     print("process CPU per cycle, us (= cores x 1000 at 1 kHz, before the real-time pacer's spin): "
           + ", ".join(f"{k} {v:.1f}" for k, v in tree.items()) + f"; tree {sum(tree.values()):.1f}")
+    print("context switches (wake-ups) per cycle, every thread: "
+          + ", ".join(f"{k} {(w1[k] - w0[k]) / n:.2f}" for k in pids))
     if profile:
         s = io.StringIO()
-        pstats.Stats(pr, stream=s).sort_stats("tottime").print_stats(profile)
+        pstats.Stats(pr, stream=s).sort_stats(sort).print_stats(profile)
         print("\n".join(line[:150] for line in s.getvalue().splitlines() if line.strip()))
         return
     print(f"{'stage':8s} {'calls/cycle':>11s} {'p50 us':>8s} {'p99 us':>8s} {'us/cycle':>9s}")
     total = 0.0
-    for st in STAGES:
+    for st in STAGES + SUBSTAGES:
+        if not acc[st]:
+            continue
         a = np.array(acc[st], dtype=float) / 1e3
         per = a.sum() / n
-        total += per
+        total += per if st in STAGES else 0.0
         print(f"{st:8s} {len(a) / n:11.2f} {np.percentile(a, 50):8.1f} {np.percentile(a, 99):8.1f} {per:9.1f}")
     print(f"{'sum':8s} {'':11s} {'':8s} {'':8s} {total:9.1f}   (the rest of the loop thread: "
           f"{t_cpu / n * 1e6 - total:.1f} us per cycle)")
@@ -143,9 +198,16 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--controller", default="nnasmc-robust")
     ap.add_argument("--control", choices=("auto", "python"), default="auto")
+    ap.add_argument("--realtime", action="store_true",
+                    help="pace on the clock at 1 kHz (the emulator in real time too) instead of lockstep")
+    ap.add_argument("--fixed-spin", action="store_true",
+                    help="--realtime: spin the whole spin_s before each deadline (the margin not learned)")
+    ap.add_argument("--sort", default="tottime", help="--cprofile: the order (tottime, cumulative, ...)")
+    ap.add_argument("--cprofile-emulator", default=None, metavar="OUT",
+                    help="also run the emulator under cProfile, its stats to OUT (read them with pstats)")
     ap.add_argument("--cprofile", type=int, default=0, metavar="N", help="cProfile the loop instead, top N by own time")
     a = ap.parse_args()
-    run(a.seconds, a.controller, a.control, a.cprofile)
+    run(a.seconds, a.controller, a.control, a.cprofile, a.realtime, a.fixed_spin, a.sort, a.cprofile_emulator)
 
 
 if __name__ == "__main__":
