@@ -2,14 +2,17 @@
 
     .venv/bin/python bench/bench_tests.py --other ../old tests/test_adversarial.py tests/test_bad_input.py
     .venv/bin/python bench/bench_tests.py --other ../old --lane        # the whole fast lane (README command)
+    .venv/bin/python bench/bench_tests.py --other ../old --fresh-clone # README's whole command, as on a new machine
 
 Each file runs as `python -m pytest -q -p no:cacheprovider -n 0 FILE` (one process: its CPU is not shared
 with another worker), once in each checkout with that checkout's own .venv, the two alternating, and the
 table gives wall and CPU (user + sys of the pytest process and every process it started) per file, and
 their ratio. `--lane` runs the README's command (`python -m pytest -q`, xdist as tests/conftest.py sets it)
 in each checkout instead, with a JUnit XML, and prints its wall and CPU and the seconds of tests per xdist
-group (the largest group bounds the lane's wall). The load average is printed before and after: on a shared
-machine read the ratios, not the seconds.
+group (the largest group bounds the lane's wall). `--fresh-clone` clones each checkout into a temporary
+directory and runs the README's whole test command there (venv, install and fast lane, read from that clone's
+README.md) with an empty numba kernel cache (MWOV_HIL_KERNEL_DIR), as on a new machine. The load average is
+printed before and after: on a shared machine read the ratios, not the seconds.
 """
 
 from __future__ import annotations
@@ -121,15 +124,66 @@ def lane_table(trees: dict[str, Path], keep: Path | None = None) -> None:
         print(f"  {f:40s} " + " ".join(f"{res[n][4].get(f, 0.0):14.1f}" for n in names))
 
 
+def _readme_command(tree: Path) -> str:
+    """The test command of README.md ("The two commands"): the line after `# the tests`."""
+    lines = (tree / "README.md").read_text().splitlines()
+    for i, line in enumerate(lines[:-1]):
+        if line.strip() == "# the tests":
+            return lines[i + 1].strip()
+    sys.exit(f"bench_tests: error: no '# the tests' command in {tree / 'README.md'}")
+
+
+def fresh_clone_table(trees: dict[str, Path], repeat: int = 1) -> None:
+    print(f"load before: {_load()}")
+    res: dict[str, list[tuple[float, float, float, int, str]]] = {n: [] for n in trees}
+    for r in range(repeat):
+        for name, tree in trees.items():
+            with tempfile.TemporaryDirectory(prefix="bench-clone-") as d, \
+                    tempfile.TemporaryDirectory(prefix="bench-kernels-") as kernels:
+                clone = Path(d) / "clone"
+                subprocess.run(["git", "clone", "-q", str(tree), str(clone)], check=True)
+                cmd = _readme_command(clone)
+                env = {**os.environ, "MWOV_HIL_KERNEL_DIR": kernels}
+                env.pop("VIRTUAL_ENV", None)
+                before = resource.getrusage(resource.RUSAGE_CHILDREN)
+                t0 = time.perf_counter()
+                p = subprocess.run(["bash", "-c", cmd], cwd=clone, capture_output=True, text=True, env=env,
+                                   stdin=subprocess.DEVNULL)
+                wall = time.perf_counter() - t0
+                after = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+            lines = [x for x in p.stdout.splitlines() if x.strip()]
+            tail = next((x for x in reversed(lines) if re.search(r"\d+ (passed|failed|error)", x)), "").strip("= ")
+            m = re.search(r" in ([0-9.]+)s", tail)
+            pytest_s = float(m.group(1)) if m else float("nan")
+            compiles = next((x for x in lines if x.startswith("numba compiles during the tests:")), "")
+            res[name].append((wall, pytest_s, cpu, p.returncode, f"{tail}; {compiles}"))
+            print(f"  {name} #{r + 1} ({cmd}): {wall:.1f} s whole, {pytest_s:.1f} s pytest, {cpu:.1f} s CPU, "
+                  f"exit {p.returncode}: {tail}; {compiles}; load {_load()}", flush=True)
+    print(f"load after: {_load()}")
+    names = list(trees)
+    print(f"\n{'(median of ' + str(repeat) + ')':30s} " + " ".join(f"{n:>14s}" for n in names))
+    for label, i in (("whole command s", 0), ("of it pytest s", 1), ("CPU (user + sys) s", 2)):
+        med = [sorted(x[i] for x in res[n])[len(res[n]) // 2] for n in names]
+        print(f"{label:30s} " + " ".join(f"{v:14.1f}" for v in med))
+    print(f"{'install (whole - pytest) s':30s} " + " ".join(
+        f"{sorted(x[0] - x[1] for x in res[n])[len(res[n]) // 2]:14.1f}" for n in names))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--other", type=Path, required=True, help="another checkout with its own .venv (e.g. main)")
     ap.add_argument("--lane", action="store_true", help="the whole fast lane in each, not single files")
+    ap.add_argument("--fresh-clone", action="store_true",
+                    help="README's whole test command in a fresh clone of each, empty kernel cache (a new machine)")
+    ap.add_argument("--repeat", type=int, default=1, help="with --fresh-clone: runs of each, alternating")
     ap.add_argument("--keep-xml", type=Path, metavar="DIR", help="with --lane: keep each lane's JUnit XML in DIR")
     ap.add_argument("files", nargs="*", help="test files, relative to the checkouts")
     a = ap.parse_args(argv)
     trees = {"other": a.other.resolve(), "this": HERE}
-    if a.lane:
+    if a.fresh_clone:
+        fresh_clone_table(trees, a.repeat)
+    elif a.lane:
         lane_table(trees, a.keep_xml.resolve() if a.keep_xml else None)
     elif a.files:
         files_table(trees, a.files)
