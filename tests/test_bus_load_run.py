@@ -124,3 +124,27 @@ def test_the_batched_count_equals_the_frame_by_frame_meter():
     got = batched.summary()["buses"]["can0"]
     want = ref.stats("can0").to_dict()
     assert got == want and got["windows"] >= 5 and got["late_frames"] > 0 and got["error_frames"] > 0
+
+
+def test_a_batch_of_eight_byte_classic_frames_counts_as_frame_by_frame():
+    """The usual batch (every frame classic, 8 data bytes, bytes) is joined in one call: the same figures as
+    BusLoadMeter.add frame by frame; a batch with one 7-byte frame goes the general way, the same again."""
+    import random
+
+    from mwov_hil.log.bus_load import BATCH, RunLoadMeter
+    from mwov_hil.protocol.measured_load import BusLoadMeter
+
+    for odd in (None, 3 * BATCH // 2):
+        r = random.Random(11)
+        batched = RunLoadMeter({"bitrate": 1_000_000})
+        ref = BusLoadMeter(1_000_000)
+        t = 1_000.0
+        for k in range(3 * BATCH + 5):
+            t += r.choice((0.0001, 0.0002, 0.001))
+            cid = r.randrange(0x800)
+            data = bytes(r.randrange(256) for _ in range(7 if k == odd else 8))
+            batched.can(int(t * 1e9), cid, data, k % 2 == 0, int(t * 1e9), 0, len(data), "can1")
+            ref.add(int(t * 1e9) / 1e9, cid, data, bus="can1")
+        ref.close()
+        got = batched.summary()["buses"]["can1"]
+        assert got == ref.stats("can1").to_dict() and got["windows"] >= 1

@@ -82,12 +82,16 @@ class RunLoadMeter:
         bits = np.full(n, ERROR_FRAME_BITS, dtype=np.int64)
         if ok.any():
             sel = np.flatnonzero(ok)
-            data = np.frombuffer(b"".join(bytes(datas[i]).ljust(8, b"\0") for i in sel.tolist()),
-                                 dtype=np.uint8).reshape(-1, 8)
+            if len(sel) == n and all(type(d) is bytes for d in datas) and bool((lens == 8).all()):
+                # (the usual batch: every frame a classic one with 8 data bytes; the same rows, joined in C)
+                data = np.frombuffer(b"".join(datas), dtype=np.uint8).reshape(-1, 8)
+            else:
+                data = np.frombuffer(b"".join(bytes(datas[i]).ljust(8, b"\0") for i in sel.tolist()),
+                                     dtype=np.uint8).reshape(-1, 8)
             bits[sel] = frame_bits_many(ids[sel], data, np.where(rtr[sel], 0, lens[sel]), extended=ext[sel],
                                         remote=rtr[sel], dlc=dlc[sel])
         m = self.meter
-        one_bus = all(b == buses[0] for b in buses)
+        one_bus = buses.count(buses[0]) == n  # (a tuple's count runs in C: this is every frame of the run)
         if one_bus and bool((ok | err).all()):  # the usual case: one bus, classic frames only
             m.add_batch(ts, bits, bus=buses[0] or DEFAULT_BUS, error=err, remote=rtr)
             return
