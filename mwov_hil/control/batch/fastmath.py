@@ -44,13 +44,20 @@ _LN2_LO = 1.90821492927058770002e-10
 _EXP_LO, _EXP_HI = -708.0, 709.0  # 2^k stays a normal number (k in [-1022, 1023])
 
 
+#: Taylor coefficients as constants: a division per term (x / 6.0, x / 20.0, ...) is an ~14-cycle
+#: instruction on the polynomial's critical path, and without fastmath LLVM may not turn x / 6.0 into
+#: x * (1 / 6.0) (1 / 6 is not a binary fraction). Horner on these is a multiply and an add per term.
+_S1, _S2, _S3, _S4, _S5, _S6, _S7 = ((-1.0) ** k / math.factorial(2 * k + 1) for k in range(1, 8))  # sin: 1/3! ..
+_K1, _K2, _K3, _K4, _K5, _K6, _K7, _K8 = ((-1.0) ** k / math.factorial(2 * k) for k in range(1, 9))  # cos: 1/2! ..
+
+
 @jit
 def rot(c: float, s: float, d: float) -> tuple[float, float]:
     """(cos(a + d), sin(a + d)) from c = cos a, s = sin a, for |d| <= ROT_MAX (Taylor to d^9 / d^10:
     the next terms are below 3e-17 relative there)."""
     d2 = d * d
-    sd = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0))))
-    cm = d2 * 0.5 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))  # 1 - cos d
+    sd = d + d * d2 * (_S1 + d2 * (_S2 + d2 * (_S3 + d2 * _S4)))
+    cm = -d2 * (_K1 + d2 * (_K2 + d2 * (_K3 + d2 * (_K4 + d2 * _K5))))  # 1 - cos d
     return c - (c * cm + s * sd), s - (s * cm - c * sd)
 
 
@@ -145,15 +152,13 @@ def sincos_turn(u: float) -> tuple[float, float]:
     n = np.rint(4.0 * u)
     r = (u - 0.25 * n) * (2.0 * math.pi)
     r2 = r * r
-    s = r * (1.0 - r2 / 6.0 * (1.0 - r2 / 20.0 * (1.0 - r2 / 42.0 * (1.0 - r2 / 72.0 * (1.0 - r2 / 110.0 * (
-        1.0 - r2 / 156.0 * (1.0 - r2 / 210.0)))))))
-    c = 1.0 - r2 / 2.0 * (1.0 - r2 / 12.0 * (1.0 - r2 / 30.0 * (1.0 - r2 / 56.0 * (1.0 - r2 / 90.0 * (
-        1.0 - r2 / 132.0 * (1.0 - r2 / 182.0 * (1.0 - r2 / 240.0)))))))
-    q = int(n) % 4
-    if q == 0:
-        return c, s
-    if q == 1:
-        return -s, c
-    if q == 2:
-        return -c, -s
-    return s, -c
+    r4 = r2 * r2  # Estrin's scheme: two short chains instead of one long one
+    s = r + r * r2 * ((_S1 + r2 * _S2) + r4 * ((_S3 + r2 * _S4) + r4 * ((_S5 + r2 * _S6) + r4 * _S7)))
+    c = 1.0 + r2 * ((_K1 + r2 * _K2) + r4 * ((_K3 + r2 * _K4) + r4 * ((_K5 + r2 * _K6) + r4 * (_K7 + r2 * _K8))))
+    # the quarter turn q = n mod 4 picks (c, s), (-s, c), (-c, -s) or (s, -c): by selects and an exact
+    # sign flip, not branches (q is random: a branch on it mispredicts one time in two or more)
+    q = int(n) & 3
+    odd = (q & 1) == 1
+    cs = s if odd else c
+    sn = c if odd else s
+    return cs * (-1.0 if q == 1 or q == 2 else 1.0), sn * (-1.0 if q >= 2 else 1.0)
