@@ -15,8 +15,9 @@ bookkeeping and log record), poll.bus = the bus's batch receive alone, poll.deco
 (CRC, E2E counter, the message). Each timer costs about 0.2 us of the stage it wraps. In real time the
 rest of the loop thread is mostly the pacer: the wake-up and the spin before each deadline.
 
-Run: python bench/profile_cycle.py [--seconds 5] [--controller nnasmc-robust] [--realtime [--fixed-spin]]
+Run: python bench/profile_cycle.py [--seconds 5] [--controller nnasmc-robust] [--realtime [--adaptive-spin]]
          [--cprofile 25 [--sort cumulative]] [--cprofile-emulator OUT.prof] [--control auto|python]
+         [--baseline-python OTHER/.venv/bin/python [--rounds 2]]   (O N O N, one table of both)
      (another checkout: cd OTHER && OTHER/.venv/bin/python THIS/bench/profile_cycle.py ..., from OTHER's directory
      so that its emulator, `python -m plant_emulator`, is its own code too)
 """
@@ -27,7 +28,9 @@ import argparse
 import cProfile
 import dataclasses
 import io
+import json
 import os
+import subprocess
 import pstats
 import sys
 import tempfile
@@ -92,7 +95,8 @@ def switches(pid: int) -> int:
 
 
 def run(seconds: float, controller: str, control: str, profile: int, realtime: bool = False,
-        fixed_spin: bool = False, sort: str = "tottime", emu_profile: str | None = None) -> None:
+        adaptive_spin: bool = False, sort: str = "tottime", emu_profile: str | None = None,
+        json_out: str | None = None) -> None:
     sc = dataclasses.replace(load_scenario("case2"), duration_s=seconds)
     spec = embedded_bus_spec()
     prof_emu = ["-m", "cProfile", "-o", emu_profile] if emu_profile else []
@@ -106,7 +110,7 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
     kw: dict[str, Any] = {} if control == "auto" else {"control": control}  # (auto: also a checkout without it)
     ncfg: dict[str, Any] = {"lockstep": not realtime}
     if "adaptive_spin" in {f.name for f in dataclasses.fields(NodeConfig)}:  # (an older checkout has no such field)
-        ncfg["adaptive_spin"] = not fixed_spin
+        ncfg["adaptive_spin"] = adaptive_spin
     node = make_node(bus, sc, controller, node=NodeConfig(**ncfg), sink=sink,
                      on_event=lambda level, text: print(f"  {level}: {text}", file=sys.stderr), **kw)
     acc: dict[str, list[int]] = {s: [] for s in STAGES + SUBSTAGES}
@@ -192,6 +196,19 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
         print(f"{st:8s} {len(a) / n:11.2f} {np.percentile(a, 50):8.1f} {np.percentile(a, 99):8.1f} {per:9.1f}")
     print(f"{'sum':8s} {'':11s} {'':8s} {'':8s} {total:9.1f}   (the rest of the loop thread: "
           f"{t_cpu / n * 1e6 - total:.1f} us per cycle)")
+    if json_out:  # (one side of --baseline-python: the figures its table shows)
+        fig: dict[str, float] = {"load": os.getloadavg()[0], "compute p50 (the run's)": tm.compute_p50_us}
+        for st in STAGES + SUBSTAGES:
+            if acc[st]:
+                fig[("  " if st in SUBSTAGES else "") + st] = float(np.sum(acc[st])) / 1e3 / n
+        fig["rest of the loop thread"] = t_cpu / n * 1e6 - total
+        fig.update({f"{k} process": v for k, v in tree.items()})
+        fig["tree"] = sum(tree.values())
+        fig.update({f"{k} switches": (w1[k] - w0[k]) / n for k in pids})
+        if realtime:
+            fig.update({"lateness p50": tm.lateness_p50_us, "lateness p99": tm.lateness_p99_us,
+                        "period error p99": tm.period_error_p99_us})
+        Path(json_out).write_text(json.dumps(fig))
 
 
 def main() -> None:
@@ -201,14 +218,48 @@ def main() -> None:
     ap.add_argument("--control", choices=("auto", "python"), default="auto")
     ap.add_argument("--realtime", action="store_true",
                     help="pace on the clock at 1 kHz (the emulator in real time too) instead of lockstep")
-    ap.add_argument("--fixed-spin", action="store_true",
-                    help="--realtime: spin the whole spin_s before each deadline (the margin not learned)")
+    ap.add_argument("--adaptive-spin", action="store_true",
+                    help="--realtime: the spin margin learned from the loop's sleeps (NodeConfig.adaptive_spin)")
     ap.add_argument("--sort", default="tottime", help="--cprofile: the order (tottime, cumulative, ...)")
     ap.add_argument("--cprofile-emulator", default=None, metavar="OUT",
                     help="also run the emulator under cProfile, its stats to OUT (read them with pstats)")
     ap.add_argument("--cprofile", type=int, default=0, metavar="N", help="cProfile the loop instead, top N by own time")
+    ap.add_argument("--baseline-python", default=None, metavar="PY",
+                    help="run this profile O N O N: OTHER/.venv/bin/python on that checkout (from its directory) and "
+                         "this checkout's python, `--rounds` times each, and print one table of both")
+    ap.add_argument("--rounds", type=int, default=2, help="--baseline-python: rounds (default 2)")
+    ap.add_argument("--json-out", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
-    run(a.seconds, a.controller, a.control, a.cprofile, a.realtime, a.fixed_spin, a.sort, a.cprofile_emulator)
+    if a.baseline_python:
+        side_by_side(a)
+        return
+    run(a.seconds, a.controller, a.control, a.cprofile, a.realtime, a.adaptive_spin, a.sort, a.cprofile_emulator,
+        a.json_out)
+
+
+def side_by_side(a: argparse.Namespace) -> None:
+    """The same profile of two checkouts in alternation (each its own process tree), one table (us per cycle)."""
+    here = Path(__file__).absolute()
+    sides = (("old", a.baseline_python, Path(a.baseline_python).absolute().parents[2]),
+             ("new", sys.executable, here.parents[1]))
+    args = ["--seconds", str(a.seconds), "--controller", a.controller, "--control", a.control,
+            *(["--realtime"] if a.realtime else []), *(["--adaptive-spin"] if a.adaptive_spin else [])]
+    cols: list[tuple[str, dict[str, float]]] = []
+    with tempfile.TemporaryDirectory(prefix="profile-cycle-") as d:
+        for r in range(a.rounds):
+            for name, py, cwd in sides:
+                out = Path(d) / f"{name}{r}.json"
+                subprocess.run([py, str(here), *args, "--json-out", str(out)], cwd=str(cwd), check=True,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                cols.append((f"{name} r{r + 1}", json.loads(out.read_text())))
+    mode = "real time" if a.realtime else "lockstep"
+    print(f"{a.controller}, {mode}, {a.seconds:g} s per run, O N alternating ({sides[0][1]} vs this checkout); "
+          "us per cycle (thread CPU of the stages, process CPU = cores x 1000), switches per cycle")
+    keys = list(dict.fromkeys(k for _, c in cols for k in c))
+    print(f"{'':34s}" + "".join(f"{n:>10s}" for n, _ in cols))
+    for k in keys:
+        print(f"{k:34s}" + "".join(f"{c.get(k, float('nan')):10.2f}" if "switches" in k or k == "load"
+                                   else f"{c.get(k, float('nan')):10.1f}" for _, c in cols))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,8 @@ its own sleeps wake (the overshoot, measured each wake-up) and sleeps to deadlin
 5th largest overshoot of the last 1000 sleeps + 5 us (at least 10 us, at most `spin_s`). A sleep that wakes
 later than margin - 5 us puts the margin back to spin_s at once and holds it there for the next 1000 sleeps:
 the timer's lateness comes in bursts (another process's load), and a margin lowered for a quiet spell would
-otherwise make the burst's cycles late until the window caught up (measured: lateness p99 3 -> 140 us). Where
+otherwise make the burst's cycles late until the window caught up (measured: lateness p99 3 -> 140 us); the
+margin is worked out where half a period is left before the deadline, never between wake-up and deadline. Where
 the timer is good (SCHED_FIFO, quiet: 12 / 24 us at p50 / p99 here) the spin is ~15 us instead of ~38; until
 1000 sleeps are seen, and wherever the timer is worse, the margin is spin_s: no worse than without it.
 Deadlines are k * period from the start, so the
@@ -94,10 +95,13 @@ class RateLoop:
     def wait(self) -> tuple[int, float]:
         """Wait for the next deadline. Returns (cycle index k, lateness in s of this wake-up)."""
         clock, period = self.clock, self.period
-        if self._due:
-            self._relearn()
         target = self.t0 + self.k * period
         now = clock()
+        if self._due and target - now > 0.5 * period:
+            # (~50 us on a loaded host: only where half a period is left, or it would make this cycle late, and
+            # every 100th cycle is the p99; else at a later wait)
+            self._relearn()
+            now = clock()
         self.last_skipped = 0
         if now > target + period:
             # We are past the *next* deadline too: skip to the newest deadline, do not burst.
@@ -109,12 +113,18 @@ class RateLoop:
             target = self.t0 + self.k * period
         else:
             remaining = target - now - self.margin
+            woke = 0.0
             if remaining > 0:
                 self.sleep(remaining)
-                if self.adaptive:
-                    self._learn(clock() - now - remaining)
+                woke = clock()
             while clock() < target:
                 pass
+            if woke and self.adaptive:  # (after the deadline: nothing runs between the wake-up and the deadline)
+                late = clock() - target
+                self._learn(woke - now - remaining)
+                k = self.k
+                self.k += 1
+                return k, late
         k = self.k
         self.k += 1
         return k, clock() - target

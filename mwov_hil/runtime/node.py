@@ -67,7 +67,9 @@ class NodeConfig:
     lockstep_timeout_s: float = 2.0
     spin_s: float = 50e-6  # with 1 ns timer slack a sleep wakes <= 33 us late at p99 (realtime/loop.py)
     #: spin less where the timer wakes on time: the margin learned from the loop's own sleeps, at most spin_s
-    adaptive_spin: bool = True
+    #: (realtime/loop.py). Off: on this shared VM its runs showed a higher lateness p99 than the fixed spin's
+    #: even where the margin was never lowered (docs/performance.md); to be judged on a quiet machine.
+    adaptive_spin: bool = False
     envelope_m: float | None = None
     envelope_rad: float | None = None
     #: after an operator reset the reference speeds up from rest over this time (ControlStack.retime_from)
