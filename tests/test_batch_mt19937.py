@@ -10,7 +10,7 @@ import pytest
 
 from mwov_hil.sim.batch import compiled
 
-DRAWS = 3 * 624 + 5  # three refills of the state, and into a fourth
+DRAWS = 3 * 624 + 5  # four refills: a fresh state refills at its first draw, then every 624
 
 
 def _state(seed: int) -> np.ndarray:
