@@ -5,17 +5,7 @@ import pytest
 
 from mwov_hil.realtime.loop import RateLoop
 
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.t = 100.0
-
-    def __call__(self) -> float:
-        self.t += 1e-7  # every clock read costs a little, so spins terminate
-        return self.t
-
-    def sleep(self, s: float) -> None:
-        self.t += s
+from fake_clock import FakeClock
 
 
 class OvershootClock(FakeClock):
