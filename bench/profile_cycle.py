@@ -15,7 +15,7 @@ bookkeeping and log record), poll.bus = the bus's batch receive alone, poll.deco
 (CRC, E2E counter, the message). Each timer costs about 0.2 us of the stage it wraps. In real time the
 rest of the loop thread is mostly the pacer: the wake-up and the spin before each deadline.
 
-Run: python bench/profile_cycle.py [--seconds 5] [--controller nnasmc-robust] [--realtime [--adaptive-spin]]
+Run: python bench/profile_cycle.py [--seconds 5] [--controller nnasmc-robust] [--realtime]
          [--cprofile 25 [--sort cumulative]] [--cprofile-emulator OUT.prof] [--control auto|python]
          [--baseline-python OTHER/.venv/bin/python [--rounds 2]]   (O N O N, one table of both)
      (another checkout: cd OTHER && OTHER/.venv/bin/python THIS/bench/profile_cycle.py ..., from OTHER's directory
@@ -95,7 +95,7 @@ def switches(pid: int) -> int:
 
 
 def run(seconds: float, controller: str, control: str, profile: int, realtime: bool = False,
-        adaptive_spin: bool = False, sort: str = "tottime", emu_profile: str | None = None,
+        sort: str = "tottime", emu_profile: str | None = None,
         json_out: str | None = None) -> None:
     sc = dataclasses.replace(load_scenario("case2"), duration_s=seconds)
     spec = embedded_bus_spec()
@@ -109,8 +109,6 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
                                 mode="hil" if realtime else "hil-lockstep", config={}, attachments={})
     kw: dict[str, Any] = {} if control == "auto" else {"control": control}  # (auto: also a checkout without it)
     ncfg: dict[str, Any] = {"lockstep": not realtime}
-    if "adaptive_spin" in {f.name for f in dataclasses.fields(NodeConfig)}:  # (an older checkout has no such field)
-        ncfg["adaptive_spin"] = adaptive_spin
     node = make_node(bus, sc, controller, node=NodeConfig(**ncfg), sink=sink,
                      on_event=lambda level, text: print(f"  {level}: {text}", file=sys.stderr), **kw)
     acc: dict[str, list[int]] = {s: [] for s in STAGES + SUBSTAGES}
@@ -218,8 +216,6 @@ def main() -> None:
     ap.add_argument("--control", choices=("auto", "python"), default="auto")
     ap.add_argument("--realtime", action="store_true",
                     help="pace on the clock at 1 kHz (the emulator in real time too) instead of lockstep")
-    ap.add_argument("--adaptive-spin", action="store_true",
-                    help="--realtime: the spin margin learned from the loop's sleeps (NodeConfig.adaptive_spin)")
     ap.add_argument("--sort", default="tottime", help="--cprofile: the order (tottime, cumulative, ...)")
     ap.add_argument("--cprofile-emulator", default=None, metavar="OUT",
                     help="also run the emulator under cProfile, its stats to OUT (read them with pstats)")
@@ -233,7 +229,7 @@ def main() -> None:
     if a.baseline_python:
         side_by_side(a)
         return
-    run(a.seconds, a.controller, a.control, a.cprofile, a.realtime, a.adaptive_spin, a.sort, a.cprofile_emulator,
+    run(a.seconds, a.controller, a.control, a.cprofile, a.realtime, a.sort, a.cprofile_emulator,
         a.json_out)
 
 
@@ -243,7 +239,7 @@ def side_by_side(a: argparse.Namespace) -> None:
     sides = (("old", a.baseline_python, Path(a.baseline_python).absolute().parents[2]),
              ("new", sys.executable, here.parents[1]))
     args = ["--seconds", str(a.seconds), "--controller", a.controller, "--control", a.control,
-            *(["--realtime"] if a.realtime else []), *(["--adaptive-spin"] if a.adaptive_spin else [])]
+            *(["--realtime"] if a.realtime else [])]
     cols: list[tuple[str, dict[str, float]]] = []
     with tempfile.TemporaryDirectory(prefix="profile-cycle-") as d:
         for r in range(a.rounds):

@@ -4,10 +4,20 @@ import pytest
 
 from mwov_hil.realtime.loop import RateLoop, TimingStats
 
-from fake_clock import FakeClock
-
 # deadline pacing measured against the wall clock (tier: `pytest -m realtime`, in .ci/run)
 pytestmark = pytest.mark.realtime
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        self.t += 1e-7  # every clock read costs a little, so spins terminate
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
 
 
 def test_deadlines_are_absolute_and_do_not_drift():

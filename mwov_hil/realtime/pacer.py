@@ -49,9 +49,8 @@ class Pacer(Protocol):
 
 class RealTimePacer:
     def __init__(self, period_s: float, poll: PollFn, spin_s: float = 50e-6,
-                 clock: Callable[[], float] = time.perf_counter, adaptive_spin: bool = False) -> None:
-        # (adaptive_spin: the spin before each deadline shrinks where the timer wakes on time; realtime/loop.py)
-        self.loop = RateLoop(period_s, spin_s, clock, adaptive_spin=adaptive_spin)
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.loop = RateLoop(period_s, spin_s, clock)
         self.poll = poll
 
     @property

@@ -66,10 +66,6 @@ class NodeConfig:
     enable_timeout_s: float = 2.0
     lockstep_timeout_s: float = 2.0
     spin_s: float = 50e-6  # with 1 ns timer slack a sleep wakes <= 33 us late at p99 (realtime/loop.py)
-    #: spin less where the timer wakes on time: the margin learned from the loop's own sleeps, at most spin_s
-    #: (realtime/loop.py). Off: on this shared VM its runs showed a higher lateness p99 than the fixed spin's
-    #: even where the margin was never lowered (docs/performance.md); to be judged on a quiet machine.
-    adaptive_spin: bool = False
     envelope_m: float | None = None
     envelope_rad: float | None = None
     #: after an operator reset the reference speeds up from rest over this time (ControlStack.retime_from)
@@ -209,7 +205,7 @@ class ControllerNode:
             return LockstepPacer(self.poll, d.all_fresh, self.cfg.lockstep_timeout_s,
                                  stop=lambda: self._stop_reason is not None,
                                  missing=lambda: "wheel(s) " + ", ".join(str(w.wheel) for w in d.wheels if not w.fresh))
-        return RealTimePacer(self.dt, self.poll, self.cfg.spin_s, adaptive_spin=self.cfg.adaptive_spin)
+        return RealTimePacer(self.dt, self.poll, self.cfg.spin_s)
 
     # -- the loop -----------------------------------------------------------------------------
     def run(self) -> RunResult:
