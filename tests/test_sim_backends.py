@@ -15,10 +15,10 @@ from mwov_hil.sim import simulate
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed (pip install -e '.[sweep]')")
 
 
-#: the engines the fast lane compiles: the shipped default's (`run`, `sim` and the sweeps default to it) and
-#: pid's (the simple one its sweep and study tests run); every other controller's (each 25-45 s of CPU to
-#: compile cold: the plant, sensors and metrics are inlined in every engine) is checked in the slow tier
-LANE_CONTROLLERS = ("nnasmc-robust", "pid")
+#: the engine the fast lane compiles: the shipped default's (`run`, `sim` and the sweeps default to it; the
+#: lane's sweep and study tests run it); every other controller's (each 20-45 s of CPU to compile cold: the
+#: plant, sensors and metrics are inlined in every engine) is checked in the slow tier
+LANE_CONTROLLERS = ("nnasmc-robust",)
 
 
 def _tiered(controllers) -> list:

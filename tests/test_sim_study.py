@@ -40,8 +40,10 @@ def test_the_plan_lists_every_scenario_plant_outer_and_controller_in_order():
 
 def test_progress_reaches_the_whole_study_and_rows_match_results():
     seen = []
-    # (two controllers whose engines the fast lane compiles anyway: each other one costs ~30 s of CPU cold)
-    req = SimRequest(scenarios=["case2"], controllers=["pid", "nnasmc-robust"], duration_s=0.3, log=False)
+    # (on the reference loop: a compiled engine other than robust NNASMC's costs 20-30 s of CPU cold, and
+    # the compiled path gives the reference loop's bits, tests/test_sim_backends.py)
+    req = SimRequest(scenarios=["case2"], controllers=["pid", "nnasmc-robust"], duration_s=0.3, log=False,
+                     backend="scalar")
     out = SimStudy(req, progress=lambda done, total, label: seen.append((done, total, label))).execute()
     assert seen[-1][:2] == (600, 600) and {s[2] for s in seen} == {"case2/paper/pid", "case2/paper/nnasmc-robust"}
     assert [r["controller"] for r in out.rows] == [r.controller for r in out.results] == ["pid", "nnasmc-robust"]

@@ -44,15 +44,26 @@ duration_s = {duration}
 "sensing.speed_noise_rad_s" = {{ normal = [0.01, 0.005], clip = [0.0, 0.05] }}
 "sensing.delay_samples" = {{ choice = [0, 1, 2, 3] }}
 
-[controllers.pid]
+{controllers}"""
+
+#: three variants of the shipped default, whose compiled engine the fast lane compiles anyway (each other
+#: controller's engine costs 20-30 s of CPU to compile cold: the plant, sensors and metrics are inlined in it)
+ROBUST = """[controllers.nnasmc-robust]
+gamma = { grid = [100.0, 200.0, 300.0] }
+"""
+#: two controllers in one sweep: their variants in order, pid's engine beside robust NNASMC's (the spec's
+#: design in the fast lane; a sweep of it on both backends in the slow tier)
+MIXED = """[controllers.pid]
 [controllers.nnasmc-robust]
-gamma = {{ grid = [100.0, 300.0] }}
+gamma = { grid = [100.0, 300.0] }
 """
 
 
-def write_spec(tmp_path: Path, samples=6, sampler="lhs", chunk=4, duration=2.5, name="spec.toml") -> Path:
+def write_spec(tmp_path: Path, samples=6, sampler="lhs", chunk=4, duration=2.5, name="spec.toml",
+               controllers=ROBUST) -> Path:
     p = tmp_path / name
-    p.write_text(SPEC.format(samples=samples, sampler=sampler, chunk=chunk, duration=duration))
+    p.write_text(SPEC.format(samples=samples, sampler=sampler, chunk=chunk, duration=duration,
+                             controllers=controllers))
     return p
 
 
@@ -105,7 +116,7 @@ def test_samplers_are_seeded_and_lhs_stratifies():
 
 
 def test_distributions_map_to_their_ranges(tmp_path):
-    spec = load_spec(write_spec(tmp_path, samples=200, sampler="random"))
+    spec = load_spec(write_spec(tmp_path, samples=200, sampler="random", controllers=MIXED))
     d = Design(spec)
     vals = {k: np.array([d.point_params(p)[k] for p in range(d.points)]) for k in d.point_params(0)}
     assert vals["plant.mass_scale"].min() >= 0.7 and vals["plant.mass_scale"].max() <= 1.3
@@ -126,7 +137,8 @@ def test_rows_carry_every_sampled_value_and_every_sim_metric(tmp_path):
     assert t.num_rows == 9 and sorted(t.column("run_id").to_pylist()) == list(range(9))
     for k in ("plant.mass_scale", "disturbance.frequency_rad_s", "sensing.delay_samples", "gain.gamma", "seed"):
         assert k in t.column_names
-    sim_keys = set(sim_rows("case2", "pid", duration_s=0.01)[0]) - {"scenario", "plant", "outer", "controller"}
+    row = sim_rows("case2", "nnasmc-robust", duration_s=0.01)[0]
+    sim_keys = set(row) - {"scenario", "plant", "outer", "controller"}
     assert sim_keys == set(METRIC_KEYS) and sim_keys <= set(t.column_names)
 
 
@@ -140,16 +152,18 @@ def test_same_results_whatever_the_chunking_and_the_worker_count(tmp_path):
     assert ta.equals(tb)
 
 
-@pytest.mark.parametrize("duration", [0.6, pytest.param(2.2, marks=pytest.mark.slow)])
-def test_numpy_and_compiled_backends_give_the_same_sweep(tmp_path, duration):
+@pytest.mark.parametrize("duration,controllers", [(0.6, ROBUST), pytest.param(2.2, MIXED, marks=pytest.mark.slow)],
+                         ids=["0.6", "2.2"])
+def test_numpy_and_compiled_backends_give_the_same_sweep(tmp_path, duration, controllers):
     """Bit for bit: same trajectories and the metric sums accumulated in the same order. (Each member of a
     batch on either backend is the single run bit for bit, over 2.5 s: tests/test_batch_equivalence.py;
-    here the sweep's rows: the fast lane's 0.6 s runs cost a fifth of the numpy engine's time.)"""
+    here the sweep's rows: the fast lane's 0.6 s runs cost a fifth of the numpy engine's time; the slow
+    tier's sweep has pid beside robust NNASMC.)"""
     from mwov_hil.control.batch.jit import HAVE_NUMBA
 
     if not HAVE_NUMBA:
         pytest.skip("numba is not installed (pip install -e '.[sweep]')")
-    spec = load_spec(write_spec(tmp_path, samples=3, chunk=3, duration=duration))
+    spec = load_spec(write_spec(tmp_path, samples=3, chunk=3, duration=duration, controllers=controllers))
     run_sweep(spec, tmp_path / "n", workers=1, backend="numpy")
     run_sweep(spec, tmp_path / "c", workers=1, backend="compiled")
     tn = pq.read_table(tmp_path / "n" / "runs.parquet").sort_by("run_id")

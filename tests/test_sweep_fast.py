@@ -69,10 +69,13 @@ def largest_difference(exact: list[dict], fast: list[dict]) -> tuple[float, str]
     return worst, where
 
 
+# The fast engines are checked in the slow tier: each is a compile of its own (robust NNASMC's, the largest
+# kernel, 30-45 s of CPU cold) that no other test needs. The fast lane keeps the fast arithmetic's pieces
+# (fexp, ftanh, the rotation recurrence and the angle wrap against libm, below) and the option's refusals.
+@pytest.mark.slow
 @needs_numba
-@pytest.mark.parametrize("controller", ["nnasmc-robust", pytest.param("pid", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("controller", ["nnasmc-robust", "pid"])
 def test_fast_metrics_within_the_stated_tolerance(controller):
-    """(The fast lane: the shipped default, the one fast engine it compiles; pid's pair in the slow tier.)"""
     scs = study(8, 3.0)
     exact = simulate_batch(scs, controller, backend="compiled", math="exact")
     fast = simulate_batch(scs, controller, backend="compiled", math="fast")
@@ -98,6 +101,7 @@ def _bench_run_950():
     return dataclasses.replace(base, plant=p, sensing=s)
 
 
+@pytest.mark.slow
 @needs_numba
 @pytest.mark.parametrize("which", ["study-438", "bench-950"])
 def test_fast_feedback_stays_at_rounding_level_where_a_run_once_drifted(which):
@@ -196,6 +200,17 @@ def test_rotation_recurrence_and_angle_wrap():
         assert abs(c - math.cos(u * 2 * math.pi)) <= 1e-15 and abs(s - math.sin(u * 2 * math.pi)) <= 1e-15, u
 
 
+def _small_sweep(tmp_path) -> list[str]:
+    spec = tmp_path / "s.toml"
+    spec.write_text(
+        '[sweep]\nname = "f"\nbase = "case2"\nsamples = 4\nsampler = "random"\nseed = 2\nchunk = 2\nworst = 0\n'
+        '[scenario]\nduration_s = 0.5\n[params]\n"disturbance.amplitude_nm" = { uniform = [5.0, 30.0] }\n'
+        '"sensing.speed_noise_rad_s" = { uniform = [0.0, 0.05] }\n[controllers.nnasmc-robust]\n'
+    )
+    return ["sweep", str(spec), "--no-plots", "-j", "1"]
+
+
+@pytest.mark.slow
 @needs_numba
 def test_sweep_command_math_fast(tmp_path, capsys):
     """The command's --math, through its entry point in this process (the fast kernels it needs are compiled
@@ -203,17 +218,22 @@ def test_sweep_command_math_fast(tmp_path, capsys):
     command end to end in its own process: tests/test_sweep.py's interrupted sweep)."""
     from mwov_hil.cli.main import main
 
-    spec = tmp_path / "s.toml"
-    spec.write_text(
-        '[sweep]\nname = "f"\nbase = "case2"\nsamples = 4\nsampler = "random"\nseed = 2\nchunk = 2\nworst = 0\n'
-        '[scenario]\nduration_s = 0.5\n[params]\n"disturbance.amplitude_nm" = { uniform = [5.0, 30.0] }\n'
-        '"sensing.speed_noise_rad_s" = { uniform = [0.0, 0.05] }\n[controllers.nnasmc-robust]\n'
-    )
-    cmd = ["sweep", str(spec), "--no-plots", "-j", "1"]
+    cmd = _small_sweep(tmp_path)
     assert main([*cmd, "-o", str(tmp_path / "fast"), "--math", "fast"]) == 0
     assert "math fast 4" in capsys.readouterr().out
     with pytest.raises(SystemExit) as bad:  # argparse's refusal: usage and the error, exit 2
         main([*cmd, "-o", str(tmp_path / "bad"), "--math", "rough"])
+    assert bad.value.code == 2 and "--math" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
+def test_sweep_command_refuses_an_unknown_math(tmp_path, capsys):
+    """The fast lane's check of the option (nothing runs, nothing is compiled): argparse's usage and the
+    error, exit 2, and no output directory."""
+    from mwov_hil.cli.main import main
+
+    with pytest.raises(SystemExit) as bad:
+        main([*_small_sweep(tmp_path), "-o", str(tmp_path / "bad"), "--math", "rough"])
     assert bad.value.code == 2 and "--math" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
 
