@@ -10,8 +10,8 @@ the wait for it are not in them.
 Stages (runtime/node.py's order): poll = the receive and decode of the cycle's frames (the wait for
 the emulator is not CPU time), read = drive.read, assess = the supervisor, step = ControlStack.step,
 write = drive.write (encode, send), record = recorder.command + cycle_row + step (the cycle row, the
-log ring). Inside poll (where the drive has them): poll.recv = FrameIO.recv (the bus, then each frame's
-bookkeeping and log record), poll.bus = the bus's batch receive alone, poll.decode = the decoder's batch
+log ring). Inside poll (where the drive has them): poll.recv = FrameIO.recv or recv_frames (the bus, then each
+frame's bookkeeping and log record), poll.bus = the bus's batch receive alone, poll.decode = the decoder's batch
 (CRC, E2E counter, the message). Each timer costs about 0.2 us of the stage it wraps. In real time the
 rest of the loop thread is mostly the pacer: the wake-up and the spin before each deadline.
 
@@ -124,7 +124,15 @@ def run(seconds: float, controller: str, control: str, profile: int, realtime: b
     if not profile:
         d.poll = _timed(acc, "poll", d.poll)  # type: ignore[method-assign]
         io_, dec = getattr(d, "io", None), getattr(d, "decoder", None)
-        if io_ is not None and dec is not None and hasattr(dec, "decode_batch"):
+        if io_ is not None and dec is not None and hasattr(dec, "decode_pairs") and hasattr(io_, "recv_frames"):
+            # (the receive without Messages: FrameIO.recv_frames, the bus's recv_frames, decode_pairs)
+            io_.recv_frames = _timed(acc, "poll.recv", io_.recv_frames)
+            if getattr(io_, "_raw", None) is not None:
+                io_._raw = _timed(acc, "poll.bus", io_._raw)
+            elif getattr(io_, "_batch", None) is not None:
+                io_._batch = _timed(acc, "poll.bus", io_._batch)
+            dec.decode_pairs = _timed(acc, "poll.decode", dec.decode_pairs)
+        elif io_ is not None and dec is not None and hasattr(dec, "decode_batch"):
             io_.recv = _timed(acc, "poll.recv", io_.recv)
             if getattr(io_, "_batch", None) is not None:
                 io_._batch = _timed(acc, "poll.bus", io_._batch)

@@ -768,3 +768,97 @@ def test_a_received_classic_frame_is_unpack_frames_message(bus_factory):
     for m, (i, d) in zip(got, [(0x123, b"\x01\x02\x03"), (0x7FF, b"")]):
         want = unpack_frame(HEADER.pack(i, len(d), 0, 0, 0) + d.ljust(8, b"\0"), m.timestamp, True, "ch")
         assert [getattr(m, s) for s in _SLOTS] == [getattr(want, s) for s in _SLOTS]
+
+
+# -- the receive without Messages (recv_frames) ---------------------------------------------------
+_ATTRS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd", "is_rx",
+          "bitrate_switch", "error_state_indicator", "dlc", "data", "channel")
+
+
+def _attrs(m: can.Message) -> tuple:
+    return tuple(bytes(getattr(m, a)) if a == "data" else getattr(m, a) for a in _ATTRS)
+
+
+def _mixed_frames() -> list[can.Message]:
+    """Every kind a member can be handed: plain classic (empty too), 29-bit, remote, error, FD (with BRS), and a
+    classic frame whose DLC is not its length (8 bytes, DLC 12)."""
+    return [msg(0x201, bytes(7)), msg(0x202, b""), msg(0x1234567, b"\x01", is_extended_id=True),
+            can.Message(arbitration_id=0x321, is_remote_frame=True, dlc=4, is_extended_id=False),
+            can.Message(arbitration_id=0x5, is_error_frame=True, data=bytes(8), is_extended_id=False),
+            msg(0x203, bytes(range(12)), is_fd=True, bitrate_switch=True),
+            can.Message(arbitration_id=0x204, data=bytes(range(8)), dlc=12, is_extended_id=False, check=False),
+            msg(0x7FF, bytes(range(8)))]
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(can_filters=[{"can_id": 0x200, "can_mask": 0x700}]),
+                                dict(receive_own_messages=True)])
+def test_recv_frames_is_recv_batch_without_the_messages(bus_factory, kw):
+    """The same frames in the same order as recv_batch: a plain classic frame from another member (no filters
+    set) as the tuple (stamp ns, CAN ID, data), whose `frame_message` is recv_batch's Message attribute for
+    attribute; every other frame the very Message recv_batch gives."""
+    a = bus_factory(fd=True)
+    b1, b2 = bus_factory(fd=True, backlog=100, **kw), bus_factory(fd=True, backlog=100, **kw)
+    assert b1.recv_batch(0.0) == [] and b2.recv_frames(0.0) == []
+    frames = _mixed_frames()
+    for m in frames:
+        a.send(m)
+    want = b1.recv_batch(0.5)
+    got = b2.recv_frames(0.5)
+    while len(got) < len(want):
+        more = b2.recv_frames(0.2)
+        assert more
+        got += more
+    assert len(got) == len(want) >= 5
+    tuples = 0
+    for g, w in zip(got, want):
+        if type(g) is tuple:
+            tuples += 1
+            assert "can_filters" not in kw and w.is_rx
+            assert not (w.is_extended_id or w.is_fd or w.is_remote_frame or w.is_error_frame)
+            ts, cid, data = g
+            assert type(data) is bytes and w.dlc == len(data)
+            assert _attrs(b2.frame_message(ts, cid, data)) == _attrs(w)
+        else:
+            assert _attrs(g) == _attrs(w)
+    # 0x202 (empty) and 0x7FF; 0x201 came after a wait (python-can's recv: a Message), the DLC-12 frame is one
+    assert tuples == (0 if "can_filters" in kw else 2)
+    assert b1.stats()["received"] == b2.stats()["received"]
+    assert b2.recv_frames(0.0) == []
+    if kw.get("receive_own_messages"):  # its own frame: the Message, is_rx False
+        b2.send(msg(0x206, b"\x06"))
+        (own,) = b2.recv_frames(0.0)
+        assert isinstance(own, can.Message) and not own.is_rx and own.arbitration_id == 0x206
+
+
+def test_recv_frames_waits_as_recv_batch_does(bus_factory):
+    a, b = bus_factory(), bus_factory()
+    assert b.recv_frames(0.0) == []
+    t0 = time.monotonic()
+    assert b.recv_frames(0.05) == []
+    assert time.monotonic() - t0 >= 0.04
+    threading.Timer(0.05, lambda: a.send_classic_batch([(0x201, b"\x01"), (0x202, b"\x02")])).start()
+    got = b.recv_frames(2.0)
+    while len(got) < 2:
+        got += b.recv_frames(0.5)
+    # after a wait the first frame is python-can's recv's Message, the rest tuples
+    assert [(m.arbitration_id, bytes(m.data)) if isinstance(m, can.Message) else m[1:] for m in got] == [
+        (0x201, b"\x01"), (0x202, b"\x02")]
+
+
+def test_send_classic_is_send_classic_batch_of_one_frame(bus_factory):
+    a, b = bus_factory(), bus_factory(backlog=100)
+    assert b.recv_batch(0.0) == []
+    for i, d in [(0x100, bytes(range(8))), (0x7FF, b""), (0x10, b"\x01\x02\x03")]:
+        a.send_classic(i, d)
+        a.send_classic_batch([(i, d)])
+    got = b.recv_batch(0.5)
+    assert [(m.arbitration_id, bytes(m.data), m.dlc, m.is_extended_id) for m in got] == [
+        (i, d, len(d), False) for i, d in [(0x100, bytes(range(8))), (0x7FF, b""), (0x10, b"\x01\x02\x03")]
+        for _ in range(2)]
+    for bad in [(0x800, b""), (0x100, bytes(9))]:
+        with pytest.raises(can.CanOperationError):
+            a.send_classic(*bad)
+    assert b.recv_batch(0.05) == [] and a.stats()["sent"] == 6
+    a.shutdown()
+    with pytest.raises(can.CanOperationError):
+        a.send_classic(0x100, b"")

@@ -130,6 +130,11 @@ def test_decode_batch_is_decode_frame_by_frame(fs: list[_Frame], cut: int) -> No
     assert got == want
     assert batch.counters == one.counters
     assert batch.e2e.skipped == one.e2e.skipped and batch.e2e.skipped_total == one.e2e.skipped_total
+    pairs = FrameDecoder()  # the same as (CAN ID, data) pairs (drives/io.py FrameIO.recv_frames)
+    got = []
+    for i in range(0, len(fs), cut):
+        got += pairs.decode_pairs([(f.arbitration_id, f.data) for f in fs[i:i + cut]])
+    assert got == want and pairs.counters == one.counters and pairs.e2e.skipped == one.e2e.skipped
 
 
 F = struct.Struct("<qId8s")

@@ -303,3 +303,46 @@ def test_frame_io_logs_every_kind_of_received_frame_with_its_flags():
     # the drive gets the data frames only (not the remote, error or 29-bit one, nor the tapped sideband)
     assert [m.arbitration_id for m in got] == [0x123] * 6
     assert fio.other_frames == 3 and fio.frames_rx == len(kinds)
+
+
+@pytest.mark.parametrize("wait", [0.0, 0.3])
+def test_frame_io_recv_frames_logs_taps_and_counts_as_recv(tmp_path, wait):
+    """FrameIO.recv_frames on the loopback bus (plain classic frames as tuples, no Message) against FrameIO.recv
+    on another member of the same channel: the same log records (but their host time), the same counters, the
+    same tapped Messages, the drive's frames as (ID, data) of recv's Messages; every kind of frame."""
+    base = str(tmp_path)
+    tx = can.Bus(interface="loopback", channel="fb", base_dir=base, fd=True)
+    r1 = can.Bus(interface="loopback", channel="fb", base_dir=base, fd=True)
+    r2 = can.Bus(interface="loopback", channel="fb", base_dir=base, fd=True)
+    logs: list[list[tuple]] = [[], []]
+    tapped: list[list[can.Message]] = [[], []]
+    try:
+        ios = [FrameIO(r, on_frame=lambda *a, i=i: logs[i].append(a[1:]), taps={0x300: tapped[i].append})
+               for i, r in enumerate((r1, r2))]
+        assert ios[1]._raw is not None and ios[0].recv(0.0) == [] and ios[1].recv_frames(0.0) == []
+        sent = [can.Message(arbitration_id=0x201, data=bytes(7), is_extended_id=False),
+                can.Message(arbitration_id=0x300, data=bytes(range(8)), is_extended_id=False),
+                can.Message(arbitration_id=0x1234567, data=b"\x01", is_extended_id=True),
+                can.Message(arbitration_id=0x321, is_remote_frame=True, dlc=4, is_extended_id=False),
+                can.Message(arbitration_id=0x5, is_error_frame=True, data=bytes(8), is_extended_id=False),
+                can.Message(arbitration_id=0x203, data=bytes(range(12)), is_fd=True, bitrate_switch=True),
+                can.Message(arbitration_id=0x204, data=bytes(8), dlc=12, is_extended_id=False, check=False),
+                can.Message(arbitration_id=0x202, data=b"", is_extended_id=False),
+                can.Message(arbitration_id=0x7FF, data=bytes(range(8)), is_extended_id=False)]
+        for m in sent:
+            tx.send(m)
+        time.sleep(0.05)
+        want = [(m.arbitration_id, bytes(m.data)) for m in ios[0].recv(wait)]
+        got = ios[1].recv_frames(wait)
+        deadline = time.monotonic() + 2
+        while len(logs[1]) < len(logs[0]) and time.monotonic() < deadline:
+            got += ios[1].recv_frames(0.1)
+    finally:
+        for b in (tx, r1, r2):
+            b.shutdown()
+    assert len(logs[0]) == len(sent)
+    assert logs[1] == logs[0]
+    assert got == want and all(type(d) is bytes for _i, d in got)
+    assert [(m.arbitration_id, bytes(m.data), m.timestamp, m.is_rx, m.channel, m.dlc) for m in tapped[1]] == [
+        (m.arbitration_id, bytes(m.data), m.timestamp, m.is_rx, m.channel, m.dlc) for m in tapped[0]] and tapped[0]
+    assert ios[1].counters() == ios[0].counters()

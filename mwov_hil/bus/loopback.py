@@ -548,6 +548,31 @@ class LoopbackBus(BusABC):
             raise CanOperationError("loopback bus is shut down")
         self._send_packed([pack_classic(i, d) for i, d in frames])
 
+    def send_classic(self, can_id: int, data: bytes) -> None:
+        """`send_classic_batch(((can_id, data),))`: one classic 11-bit data frame (the controller's command, every
+        period), the same checks, the same slot and doorbells, with less Python on the way."""
+        if self._is_shutdown:
+            raise CanOperationError("loopback bus is shut down")
+        frame = pack_classic(can_id, data)
+        mm, wfd = self._mm, self._wfd
+        with self._send_lock:
+            if self._is_shutdown:
+                raise CanOperationError("loopback bus is shut down")
+            fcntl.flock(wfd, fcntl.LOCK_EX)
+            try:
+                seq = _U64.unpack_from(mm, _SEQ_AT)[0]
+                _SLOT.pack_into(mm, _SLOTS_AT + (seq % RING_SLOTS) * _SLOT.size, seq + 1, time.time_ns(), self._token,
+                                CAN_MTU, frame)
+                _U64.pack_into(mm, _SEQ_AT, seq + 1)  # (publish: as _append)
+                if _U64.unpack_from(mm, 32)[0] != self._gen:
+                    self._refresh_peers()
+                peers = self._to_ring()
+            finally:
+                fcntl.flock(wfd, fcntl.LOCK_UN)
+            if peers:
+                self._ring_doorbells(peers)
+        self._sent += 1
+
     def _send_packed(self, frames: list[bytes]) -> None:
         if not frames:
             return
@@ -686,8 +711,10 @@ class LoopbackBus(BusABC):
         finally:
             fcntl.flock(rfd, fcntl.LOCK_UN)
 
-    def _next(self) -> Message | None:
-        """The next acceptable frame among those copied, or None."""
+    def _next(self, raw: bool = False) -> Any:
+        """The next acceptable frame among those copied, or None. `raw`: a classic 11-bit data frame from another
+        member whose DLC is its length, with no filters set, as the tuple (stamp ns, CAN ID, data bytes) instead of
+        a Message (`recv_frames`); every other frame as a Message."""
         own = self._token
         p = self._pending
         while self._pending_at < len(p):
@@ -699,6 +726,9 @@ class LoopbackBus(BusABC):
             if size == CAN_MTU:
                 can_id, n, _fl, _r, len8 = HEADER.unpack_from(frame)
                 if not can_id & _SPECIAL and n <= 8:
+                    if raw and token != own and self._filters is None and not (n == 8 and 8 < len8 <= 15):
+                        self._received += 1
+                        return (ts, can_id, frame[8:8 + n])
                     # a classic 11-bit data frame, nearly every frame here: unpack_frame's result, built
                     # directly (the Message's other flags are their defaults)
                     msg = classic_message(ts / 1e9, can_id, token != own, len8 if n == 8 and 8 < len8 <= 15 else n,
@@ -722,22 +752,22 @@ class LoopbackBus(BusABC):
             return msg
         return None
 
-    def _take(self, woken: bool = True) -> Message | None:
+    def _take(self, woken: bool = True, raw: bool = False) -> Any:
         """The next frame, from what was copied or from the ring. `woken=False` (a look before our own select):
         when the ring has nothing new (its sequence read without the lock, as `_fill` does) the doorbells
         are left for the select that follows, one recv syscall fewer per receive. After a wake-up they are
         always drained (a doorbell for frames already read would otherwise wake every select at once)."""
-        msg = self._next()
+        msg = self._next(raw)
         if msg is None:
             if not woken and self._filled and _U64.unpack_from(self._mm, _SEQ_AT)[0] == self._read_seq:
                 return None
             if not self._quiet:  # (nobody rings a quiet member; a stale doorbell is drained after its next wake)
                 self._drain_doorbells()  # first: a doorbell rung after this is for a frame the ring now holds
             self._fill()
-            msg = self._next()
+            msg = self._next(raw)
         return msg
 
-    def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
+    def _recv_internal(self, timeout: float | None, raw: bool = False) -> tuple[Any, bool]:
         if self._is_shutdown:
             raise CanOperationError("loopback bus is shut down")
         with self._recv_lock:
@@ -751,7 +781,7 @@ class LoopbackBus(BusABC):
                 if self._quiet:
                     self._set_quiet(False)  # (before the look at the ring: see there)
             # (timeout 0: drain as before; whoever selects on fileno() (python-can's Notifier) relies on it)
-            msg = self._take(woken=timeout == 0)
+            msg = self._take(timeout == 0, raw)
             if msg is not None or timeout == 0:
                 return msg, True
             end = None if timeout is None else time.monotonic() + timeout
@@ -765,7 +795,7 @@ class LoopbackBus(BusABC):
                     if self._is_shutdown:
                         break
                     raise
-                msg = self._take()
+                msg = self._take(True, raw)
                 if msg is not None:
                     return msg, True
         return None, True
@@ -783,6 +813,36 @@ class LoopbackBus(BusABC):
                     break
                 out.append(m)
         return out
+
+    def recv_frames(self, timeout: float | None = 0.0, limit: int = 4096) -> list[Any]:
+        """`recv_batch` for a reader that wants the bytes, not Messages (mwov-hil's FrameIO, every control cycle):
+        each classic 11-bit data frame from another member whose DLC is its length, with no filters set, is the
+        tuple (stamp ns, CAN ID, data bytes); every other frame is the Message `recv_batch` returns. The same
+        frames, in the same order, with the same counts; `Message(timestamp=stamp / 1e9, ...)` is what
+        `recv_batch` would have given for a tuple (tests/test_bus_loopback.py)."""
+        # (a wait goes through python-can's recv, as recv_batch's does: it passes over a frame with no data, a
+        # Message being false when empty; then the first frame is a Message)
+        first = self.recv(timeout) if timeout != 0 else self._recv_internal(0.0, True)[0]
+        if first is None:
+            return []
+        out = [first]
+        nxt = self._next
+        with self._recv_lock:
+            while len(out) < limit:
+                m = nxt(True)
+                if m is None:
+                    break
+                out.append(m)
+        return out
+
+    def frame_message(self, stamp_ns: int, can_id: int, data: bytes) -> Message:
+        """The Message `recv_batch` would have given for a `recv_frames` tuple (for a reader that needs one)."""
+        return classic_message(stamp_ns / 1e9, can_id, True, len(data), data, self._msg_channel)
+
+    @property
+    def message_channel(self) -> Any:
+        """What received Messages carry as `channel` (the channel as the caller gave it)."""
+        return self._msg_channel
 
     def fileno(self) -> int:
         # whoever asks waits on it (select, asyncio's add_reader in python-can's Notifier) before any

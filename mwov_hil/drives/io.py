@@ -122,6 +122,7 @@ class FrameIO:
         # a bus that packs classic frames without a can.Message (the loopback bus): the same frame on the wire,
         # without building and unpacking a Message for the command every cycle
         self._classic = None if fd else getattr(bus, "send_classic_batch", None)
+        self._classic1 = None if self._classic is None else getattr(bus, "send_classic", None)  # (one frame)
         self.frames_tx = 0
         self.frames_rx = 0
         self.send_errors = 0
@@ -138,10 +139,20 @@ class FrameIO:
         self.rx_dropped = 0
         self._rx_dropped_said = 0.0
         self._channel_names: dict[Any, str] = {}
+        # a bus that hands plain classic frames over as (stamp ns, CAN ID, data) tuples, no Message built (the
+        # loopback bus's recv_frames): `recv_frames` takes them the short way; their bus name, as `recv` says it
+        self._raw = getattr(bus, "recv_frames", None)
+        self._raw_message: Any = getattr(bus, "frame_message", None)
+        if self._raw is not None and self._raw_message is None:
+            self._raw = None
+        ch = getattr(bus, "message_channel", None)
+        self._raw_bus = self.bus_name if ch is None else "_".join(str(ch).split())
 
     def send(self, can_id: int, data: bytes, extended: bool = False) -> bool:
         try:
-            if self._classic is not None and not extended:
+            if self._classic1 is not None and not extended:
+                self._classic1(can_id, data)
+            elif self._classic is not None and not extended:
                 self._classic(((can_id, data),))
             else:
                 self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=extended, is_fd=self.fd,
@@ -204,16 +215,62 @@ class FrameIO:
             self._check_rx_dropped()
         if not msgs:
             return msgs
+        self.frames_rx += len(msgs)
+        return self._take(msgs)
+
+    def recv_frames(self, timeout_s: float = 0.0) -> list[tuple[int, bytes]]:
+        """`recv`, with the frames for the drive as (CAN ID, data bytes): the same frames, logged, tapped and counted
+        the same. On a bus with `recv_frames` (the loopback bus) a plain classic frame arrives as a tuple and no
+        Message is built for it (one is, for a tap); on any other bus this is `recv`'s frames as pairs."""
+        raw = self._raw
+        if raw is None:
+            return [(m.arbitration_id, bytes(m.data)) for m in self.recv(timeout_s)]
+        items: list[Any] = []
+        try:
+            items = raw(timeout_s)
+        except (can.CanError, OSError) as e:
+            self.recv_errors += 1
+            if self.recv_errors in (1, 10, 100, 1000):
+                self.on_event("error", f"CAN receive failed ({self.recv_errors} so far): {_first_line(e)}")
+        if self._rx_dropped is not None:
+            self._check_rx_dropped()
+        if not items:
+            return []
+        self.frames_rx += len(items)
+        out: list[tuple[int, bytes]] = []
+        log, taps, bus, clock, bits = self.on_frame, self.taps, self._raw_bus, time.time_ns, _BITS
+        n_bits = 0
+        for it in items:
+            if type(it) is tuple:
+                ts, cid, data = it
+                b = bits.get((len(data), False, False, False))
+                n_bits += b if b is not None else nominal_bits(len(data), False, False, False)
+                try:  # (the stamp as recv logs it: from the Message's timestamp, stamp / 1e9)
+                    log(clock(), cid, data, False, int(ts / 1e9 * 1e9) if ts else None, 0, len(data), bus)
+                except Exception:
+                    self.log_errors += 1
+                tap = taps.get(cid)
+                if tap is not None:
+                    tap(self._raw_message(ts, cid, data))
+                    continue
+                out.append((cid, data))
+            else:
+                for m in self._take([it]):
+                    out.append((m.arbitration_id, m.data if type(m.data) is bytes else bytes(m.data)))
+        self.bits += n_bits
+        return out
+
+    def _take(self, msgs: list[can.Message]) -> list[can.Message]:
+        """Log, count and tap received frames; the rest, for the drive."""
         out = []
         log, taps, name, clock = self.on_frame, self.taps, self.bus_name, time.time_ns
         names = self._channel_names
         bits = _BITS
-        self.frames_rx += len(msgs)
         n_bits = 0
         last_ch: Any = None  # (a batch comes from one channel: its name is looked up once)
         last_name = name
         for m in msgs:
-            data = m.data
+            data: Any = m.data
             if type(data) is not bytes:
                 data = bytes(data)
             ch = m.channel

@@ -136,6 +136,10 @@ class MultiFrameIO:
                 out += io.recv(0.0)
         return out
 
+    def recv_frames(self, timeout_s: float = 0.0) -> list[tuple[int, bytes]]:
+        """`recv`'s frames as (CAN ID, data bytes) pairs (FrameIO.recv_frames)."""
+        return [(m.arbitration_id, m.data if type(m.data) is bytes else bytes(m.data)) for m in self.recv(timeout_s)]
+
     def counters(self) -> dict[str, Any]:
         """The sums over the buses, and `buses`: each bus's name and counters."""
         per = [io.counters() for io in self.ios]

@@ -141,12 +141,12 @@ class NativeDrive(DriveSystem):
     def poll(self, timeout_s: float, cycle: int) -> int:
         assert self.io is not None
         self._cycle = cycle
-        msgs = self.io.recv(timeout_s)
-        if not msgs:
+        frames = self.io.recv_frames(timeout_s)  # (CAN ID, data) pairs: no Message built where the bus can help it
+        if not frames:
             return 0
         n = 0
         sign, wheel_of = self.wheel_map.sign, self._wheel_of_node
-        for m in self.decoder.decode_batch(msgs):  # the cycle's frames in one call (FrameDecoder.decode's checks)
+        for m in self.decoder.decode_pairs(frames):  # the cycle's frames in one call (FrameDecoder.decode's checks)
             if m is None:
                 continue
             n += 1

@@ -123,19 +123,18 @@ class FrameDecoder:
         c.accepted += 1
         return build(v)
 
-    def decode_batch(self, frames: Iterable[Frame]) -> list[Message | None]:
-        """`decode(f.arbitration_id, f.data)` for each frame, in order (one entry per frame, None where
-        `decode` would return None; the same counters, in the same order).
+    def decode_pairs(self, frames: Iterable[tuple[Any, Any]]) -> list[Message | None]:
+        """`decode(can_id, data)` for each (CAN ID, data) pair, in order (one entry per frame, None where `decode`
+        would return None; the same counters, in the same order).
 
-        One call for a cycle's frames: the common case (an int ID in the table, bytes of the right
-        length, a good CRC, the next counter) is written out here with the tables in locals; anything
-        else goes through `decode` itself."""
+        One call for a cycle's frames (drives/io.py FrameIO.recv_frames): the common case (an int ID in the
+        table, bytes of the right length, a good CRC, the next counter) is written out here with the tables in
+        locals; anything else goes through `decode` itself."""
         c, table, e2e, decode = self.counters, self._table, self._e2e, self.decode
         check, crc_of, from_bytes, ok = e2e.check_counter, frame_crc, int.from_bytes, E2EResult.OK
         out: list[Message | None] = []
-        for f in frames:
-            can_id, data = f.arbitration_id, f.data
-            if type(data) is bytearray:  # (python-can's own Message keeps a bytearray)
+        for can_id, data in frames:
+            if type(data) is bytearray:
                 data = bytes(data)
             entry = table.get(can_id) if type(can_id) is int else None
             if entry is None or type(data) is not bytes or len(data) != entry[0].dlc \
@@ -158,3 +157,8 @@ class FrameDecoder:
             c.accepted += 1
             out.append(build(v))
         return out
+
+    def decode_batch(self, frames: Iterable[Frame]) -> list[Message | None]:
+        """`decode(f.arbitration_id, f.data)` for each frame, in order (one entry per frame, None where
+        `decode` would return None; the same counters, in the same order): `decode_pairs` of the frames."""
+        return self.decode_pairs([(f.arbitration_id, f.data) for f in frames])
