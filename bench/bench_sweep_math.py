@@ -203,6 +203,12 @@ lap("imports (the sweep command)")
 from mwov_hil.sweep import Design, load_spec
 from mwov_hil.sweep.store import Store
 spec = load_spec(Path(sys.argv[1])); out = Path(sys.argv[2]); store = Store(out, spec, restart=True)
+figures = None
+try:
+    from mwov_hil.sweep.figproc import FigureProcess
+    figures = FigureProcess.start()
+except ImportError:  # a tree from before the figure process: it draws in the parent
+    pass
 lap("spec + store")
 from mwov_hil.sweep.worker import preload
 preload(spec, "auto", sys.argv[3])
@@ -215,12 +221,21 @@ store.combine(); table = Store(out, spec).read()
 from mwov_hil.sweep.summary import summarize, write_summary
 rows = summarize(table); write_summary(rows, out)
 lap("combine + summary")
-from mwov_hil.sweep.plots import write_plots
-write_plots(table, rows, spec, out / "plots")
-lap("plots (matplotlib import + 2 figures)")
-from mwov_hil.sweep.worst import write_worst
-write_worst(table, spec, out / "worst")
-lap("worst runs")
+if figures is None:
+    from mwov_hil.sweep.plots import write_plots
+    write_plots(table, rows, spec, out / "plots")
+    lap("plots (matplotlib import + 2 figures)")
+    from mwov_hil.sweep.worst import write_worst
+    write_worst(table, spec, out / "worst")
+    lap("worst runs")
+else:
+    figures.send(table, spec, rows, out / "plots")
+    from mwov_hil.sweep.worst import write_worst
+    write_worst(table, spec, out / "worst")
+    lap("worst runs")
+    figures.result()
+    figures.close()
+    lap("plots (the figure process's draw)")
 print(json.dumps(T))
 """
 

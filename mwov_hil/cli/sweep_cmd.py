@@ -54,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from mwov_hil.sweep.store import Store
     from mwov_hil.sweep.summary import format_summary, summarize, write_summary
 
+    figures = None
     try:
         spec = load_spec(args.spec)
         changes = {}
@@ -76,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
         out = args.out or Path("sweeps") / spec.name
         store = Store(out, spec, restart=args.restart)  # fails early on a directory of another sweep
         n_done = len(store.done())
+        if not args.no_plots:  # matplotlib's import and first draw, on the core the engine load leaves idle
+            from mwov_hil.sweep.figproc import FigureProcess
+
+            figures = FigureProcess.start()
         bar = Progress(spec.total_runs, delay_s=0.5, rate_unit="runs")
         first = {"x": True}
 
@@ -97,17 +102,24 @@ def run(args: argparse.Namespace) -> int:
         rows = summarize(table)
         write_summary(rows, out)
         written = []
-        if not args.no_plots:
+        if figures is not None:
+            figures.send(table, spec, rows, out / "plots")  # drawn there while the worst runs are written here
+        elif not args.no_plots:
             from mwov_hil.sweep.plots import write_plots
 
             written = write_plots(table, rows, spec, out / "plots")
         from mwov_hil.sweep.worst import write_worst
 
         worst = write_worst(table, spec, out / "worst")
+        if figures is not None:
+            written = figures.result()
     except SweepError as e:
         raise CliError(str(e)) from None
     except OSError as e:
         raise CliError(f"{e.filename or ''}: {e.strerror}") from None
+    finally:
+        if figures is not None:
+            figures.close()
     rate = st.computed_runs / st.wall_s * 60 if st.wall_s > 0 and st.computed_runs else 0.0
     if args.json:
         json.dump({"summary": rows, "stats": st.to_dict(), "out": str(out)}, sys.stdout, indent=2,
