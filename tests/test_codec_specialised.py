@@ -169,3 +169,28 @@ def test_ring_writer_refuses_a_record_larger_than_a_slot() -> None:
             r.writer(1, struct.Struct("<60s"))
     finally:
         r.close()
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.lists(st.floats(allow_nan=True, allow_infinity=True) | st.integers(-(2 ** 53), 2 ** 53),
+                         min_size=3, max_size=3), max_size=12), st.integers(0, 3))
+def test_ring_stamped_copier_writes_the_slots_writer_writes(rows: list[list[Any]], bad_at: int) -> None:
+    """The cycle record copied from the recorder's packed row (native float64s) is the record writer packs from
+    the values: the same slot bytes (NaN payloads, -0.0, ints as doubles), the same drops."""
+    fmt = struct.Struct("<q3d")
+    a, b = Ring.create(slot_size=64, slots=8), Ring.create(slot_size=64, slots=8)
+    try:
+        put_a, put_b = a.writer(2, fmt), b.stamped_copier(2, fmt)
+        row = struct.Struct("@3d")
+        for i, r in enumerate(rows):
+            if i == bad_at:  # a payload of another length: a drop, counted as unpackable
+                assert not put_b(i, b"\0" * 23)
+                assert not put_a(i, 0.0, 0.0, "x")
+            assert put_a(i, *r) == put_b(i, memoryview(row.pack(*r)))
+        assert _slots(a) == _slots(b)
+        assert (a.q[3], a.dropped, a.bad) == (b.q[3], b.dropped, b.bad)
+        with pytest.raises(ValueError, match="starts with"):
+            a.stamped_copier(2, struct.Struct("<3d"))
+    finally:
+        a.close()
+        b.close()

@@ -163,7 +163,8 @@ class FrameIO:
                 self.on_event("error", f"CAN send failed ({self.send_errors} so far): {_first_line(e)}")
             return False
         self.frames_tx += 1
-        self.bits += nominal_bits(len(data), extended, self.fd, self.brs)
+        b = _BITS.get((len(data), extended, self.fd, self.brs))  # (nominal_bits' cache, inline: every command)
+        self.bits += b if b is not None else nominal_bits(len(data), extended, self.fd, self.brs)
         try:  # the log must never stop a frame: a failing sink (a broken log ring) is counted, not raised
             self.on_frame(time.time_ns(), can_id, data, True, None, (F_EXT if extended else 0) | self._tx_fd_flags,
                           len(data), self.bus_name)

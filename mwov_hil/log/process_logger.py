@@ -62,6 +62,7 @@ class ProcessRunLogger:
         w = ring.writer
         self._put_can, self._put_cycle = w(T_CAN, F_CAN), w(T_CYCLE, F_CYCLE)
         self._put_cmd, self._put_fb = w(T_CMD, F_CMD), w(T_FB, F_FB)
+        self._put_cycle_packed = ring.stamped_copier(T_CYCLE, F_CYCLE)
 
     # -- the hot path: one pack_into each ---------------------------------------------------------
     def can(self, t_ns: int, can_id: int, data: bytes, tx: bool, bus_t_ns: int | None = None, flags: int = -1,
@@ -74,6 +75,11 @@ class ProcessRunLogger:
 
     def cycle(self, t_ns: int, values: tuple) -> None:
         self._put_cycle(t_ns, *values)
+
+    def cycle_packed(self, t_ns: int, row: Any) -> None:
+        """`cycle(t_ns, values)` of the values packed already as little-endian float64s (runtime/recorder.py packs
+        the row once, into its block): the same record, copied."""
+        self._put_cycle_packed(t_ns, row)
 
     def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
         self._put_cmd(t_ns, *torques_nm, counter & 0xFF)

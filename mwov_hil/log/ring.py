@@ -37,6 +37,7 @@ MAGIC = 0x4D574F564C4F4731  # "MWOVLOG1"
 HEADER = 64  # words: magic, slot size, slots, write_seq, read_seq, dropped
 W, R, D = 3, 4, 5  # word indexes in the header
 _TYPE = struct.Struct("<H")
+_STAMP = struct.Struct("<q")
 MORE = 0x8000  # type bit: this byte record continues in the next slot
 
 
@@ -112,6 +113,42 @@ class Ring:
             off = 64 + (seq % n) * slot
             try:
                 pack(mm, off + 16, *values)
+            except (struct.error, TypeError, ValueError):
+                self.bad += 1
+                q[D] = q[D] + 1
+                return False
+            mm[off + 8:off + 10] = tbytes
+            q[off >> 3] = seq + 1
+            self._w = seq + 1
+            q[W] = seq + 1
+            return True
+
+        return put
+
+    def stamped_copier(self, rtype: int, fmt: struct.Struct) -> Callable[[int, Any], bool]:
+        """`writer(rtype, fmt)` for a format '<q' + fields whose fields arrive packed already: put(t_ns, payload),
+        payload being the fields' fmt.size - 8 little-endian bytes (the recorder's cycle row, packed once into its
+        block: a copy instead of a second pack of 50 fields). The same slot bytes as writer's put(t_ns, *fields),
+        the same order of stores, the same drops (a payload of another length is one, counted in `bad`)."""
+        if not fmt.format.startswith("<q"):
+            raise ValueError(f"a stamped record starts with '<q', not {fmt.format!r}")
+        q, mm, n, slot, tbytes = self.q, self.mm, self.n, self.slot, _TYPE.pack(rtype)
+        size = fmt.size - 8
+        if fmt.size > slot - 16:
+            raise ValueError(f"a {fmt.size}-byte record does not fit a {slot}-byte slot")
+        stamp = _STAMP.pack_into
+
+        def put(t_ns: int, payload: Any) -> bool:
+            seq = self._w
+            if seq - q[R] >= n:
+                q[D] = q[D] + 1
+                return False
+            off = 64 + (seq % n) * slot
+            try:
+                if len(payload) != size:
+                    raise ValueError(payload)
+                stamp(mm, off + 16, t_ns)
+                mm[off + 24:off + 24 + size] = payload
             except (struct.error, TypeError, ValueError):
                 self.bad += 1
                 q[D] = q[D] + 1

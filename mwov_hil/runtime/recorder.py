@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 import struct
+import sys
 import time
 from collections import deque
 from collections.abc import Iterator, Sequence
@@ -58,6 +59,9 @@ class Recorder:
         self.stack = stack
         self.dt = stack.dt
         self.sink: RunSink = sink if sink is not None else NullSink()
+        # a sink that takes the cycle record as the row's packed float64s (log/process_logger.py): the row is packed
+        # once, into the block, and the log ring's slot copies those bytes (native order is the log's little-endian)
+        self._cycle_packed = getattr(self.sink, "cycle_packed", None) if sys.byteorder == "little" else None
         self.acc = RunAccumulator(bool(stack.inner.has_nn if has_nn is None else has_nn))
         self.block = max(int(block), 1)
         self._cur = np.zeros((self.block, NF))
@@ -110,7 +114,9 @@ class Recorder:
                *qd, *st.qd_dot, *st.qd_ddot, *u, *inner.s, *inner.f_hat,
                inner.w_norm, float(inner.nn_active), lateness_s * 1e6, compute_s * 1e6,
                float(overrun), float(hold))
-        _ROW.pack_into(self._cur_bytes, self._nb * _ROW.size, *row)
+        at = self._nb * _ROW.size
+        _ROW.pack_into(self._cur_bytes, at, *row)
+        packed = self._cur_bytes[at:at + _ROW.size]  # (the block's row stays as it is until the next cycle_row)
         self._nb += 1
         if len(self._ring):
             self._ring[self.n % len(self._ring)] = row
@@ -119,7 +125,10 @@ class Recorder:
             self._hand_over()
         t_ns = time.time_ns()
         sink = self.sink
-        sink.cycle(t_ns, row)
+        if self._cycle_packed is not None:
+            self._cycle_packed(t_ns, packed)
+        else:
+            sink.cycle(t_ns, row)
         # (the four wheels written out, the angles and speeds taken from the row: this runs every cycle)
         sink.wheel_feedback(t_ns, row[8:12], row[12:16],
                             (w1.counter & 0xFF, w2.counter & 0xFF, w3.counter & 0xFF, w4.counter & 0xFF),
