@@ -1,0 +1,161 @@
+"""The controller's per-cycle Python, hot, in one process: what each stage costs without the pacer, the
+other processes or a cold cache.
+
+One cycle as `mwov-hil run` has it over the loopback bus with the native drive: another member of the channel
+(the emulator's part, played here) puts the cycle's four WheelFeedback frames on the bus (plus the ground-truth
+pose every 10th cycle and the four heartbeats every 100th); then, timed: `drive.poll` (receive, log records,
+decode, plausibility), `drive.read`, `stack.step` (the case-2 stack, compiled where numba is), `drive.write` +
+`Recorder.command` (encode, send, log), `Recorder.cycle_row` + `Recorder.step` (the row, its log records,
+the summary). The records go into a real log ring (drained by this process, no writer process); the
+doorbell goes to the other member as in a run. Thread CPU time per stage (time.thread_time_ns), so a
+preemption by another process is not counted; the figures are medians over the cycles after a warm-up.
+
+    python bench/bench_cycle_hot.py [--cycles 20000] [--controller nnasmc-ripple]
+           [--baseline-python OTHER/.venv/bin/python [--rounds 3]]   (O N alternating, one table)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+STAGES = ("poll", "read", "step", "write", "record")
+
+
+def run(cycles: int, controller: str) -> dict[str, float]:
+    from mwov_hil.bus.loopback import LoopbackBus
+    from mwov_hil.drives.config import DriveConfig, WheelMap
+    from mwov_hil.drives.io import FrameIO
+    from mwov_hil.drives.native import NativeDrive
+    from mwov_hil.drives.truth import TruthTap
+    from mwov_hil.log.process_logger import ProcessRunLogger
+    from mwov_hil.log.ring import Ring
+    from mwov_hil.protocol import (DRIVER_STATUS_IDS, WHEEL_FEEDBACK_IDS, DriverFault, DriverState, DriverStatus,
+                                   FeedbackStatus, WheelFeedback, encode_driver_status, encode_wheel_feedback)
+    from mwov_hil.protocol.codec import encode_ground_truth_pose
+    from mwov_hil.protocol.messages import GroundTruthPose
+    from mwov_hil.runtime.recorder import Recorder
+    from mwov_hil.scenarios import load_scenario
+    from mwov_hil.scenarios.build import build_stack
+
+    base = tempfile.mkdtemp(prefix="cyc-")
+    ch = f"hot{os.getpid()}"
+    ctl, emu = LoopbackBus(ch, backlog=256, base_dir=base), LoopbackBus(ch, base_dir=base)
+    ring = Ring.create()
+    log = ProcessRunLogger(None, ring, None)  # type: ignore[arg-type]  # (the put side only)
+    sc = dataclasses.replace(load_scenario("case2"), duration_s=cycles / 1000.0 + 1)
+    stack = build_stack(sc, controller)
+    try:  # as runtime/compose.py has it: the compiled stack where numba is
+        from mwov_hil.control import compiled
+
+        if compiled.available(stack.inner.name):
+            compiled.compile_stack(stack)
+    except ImportError:
+        pass
+    rec = Recorder(stack, sc.steps, log)
+    rec.recording = True
+    io = FrameIO(ctl, on_frame=log.can, taps={0x300: TruthTap(rec.on_truth).tap})
+    cfg = DriveConfig("native", WheelMap(ids=(1, 2, 3, 4)), {"check_protocol": True, "liveness_s": 0.5})
+    d = NativeDrive(io, cfg, sc.dt)
+    emu.recv(0.001)  # a member that waits for frames: the controller's send rings its doorbell
+    st = [DriverStatus(n, DriverState.ENABLED, DriverFault(0), 30, 24.0, 0x2910, 0, 0) for n in (1, 2, 3, 4)]
+    thread = time.thread_time_ns
+    acc = {s: np.zeros(cycles, dtype=np.int64) for s in STAGES}
+    dt = sc.dt
+    try:
+        for k in range(cycles):
+            c = k & 0xF
+            frames = [(WHEEL_FEEDBACK_IDS[n - 1], encode_wheel_feedback(
+                WheelFeedback(n, 0.002 * k * n % 800.0, 2.0 * n, FeedbackStatus(0), c))) for n in (1, 2, 3, 4)]
+            if k % 10 == 0:
+                frames.append((0x300, encode_ground_truth_pose(GroundTruthPose(0.001 * k, 0.2, 0.3, (k // 10) & 0xF))))
+            if k % 100 == 0:
+                frames += [(DRIVER_STATUS_IDS[n - 1], encode_driver_status(dataclasses.replace(
+                    st[n - 1], counter=(k // 100) & 0xF))) for n in (1, 2, 3, 4)]
+            emu.send_classic_batch(frames)
+            emu._drain_doorbells()
+            if ring.backlog > 2000:
+                ring.take()
+                ring.release()
+            t0 = thread()
+            d.poll(0.0, k)
+            t1 = thread()
+            wheels = d.read(k)
+            t2 = thread()
+            u = stack.step(k * dt, [w.angle_rad for w in wheels], [w.velocity_rad_s for w in wheels])
+            t3 = thread()
+            d.consume()
+            d.write(u)
+            rec.command(u, d.last_cmd_counter)
+            t4 = thread()
+            rec.cycle_row(k, wheels, u, 1e-6, 5e-5, False, False)
+            rec.step()
+            t5 = thread()
+            acc["poll"][k], acc["read"][k], acc["step"][k] = t1 - t0, t2 - t1, t3 - t2
+            acc["write"][k], acc["record"][k] = t4 - t3, t5 - t4
+        assert d.decoder.counters.accepted >= 4 * cycles, d.decoder.counters
+    finally:
+        emu.shutdown()
+        ctl.shutdown()
+        ring.close()
+    warm = cycles // 10
+    out = {s: float(np.median(v[warm:])) / 1e3 for s, v in acc.items()}
+    total = sum(v[warm:] for v in acc.values())
+    out["cycle (sum)"] = float(np.median(total)) / 1e3
+    out["cycle mean"] = float(np.mean(total)) / 1e3
+    out["load"] = os.getloadavg()[0]
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cycles", type=int, default=20_000)
+    ap.add_argument("--controller", default="nnasmc-ripple")
+    ap.add_argument("--baseline-python", default=None, metavar="PY",
+                    help="run O N alternating: OTHER/.venv/bin/python (from OTHER's directory) and this checkout's")
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--json-out", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.baseline_python is None:
+        res = run(a.cycles, a.controller)
+        if a.json_out:
+            Path(a.json_out).write_text(json.dumps(res))
+            return
+        print(f"{a.controller}, {a.cycles} cycles hot, median thread CPU per stage, us (load {res['load']:.2f})")
+        for k, v in res.items():
+            if k != "load":
+                print(f"  {k:14s} {v:8.2f}")
+        return
+    here = Path(__file__).absolute()
+    sides = (("old", a.baseline_python, Path(a.baseline_python).absolute().parents[2]),
+             ("new", sys.executable, here.parents[1]))
+    cols: list[tuple[str, dict[str, Any]]] = []
+    with tempfile.TemporaryDirectory(prefix="cycle-hot-") as tmp:
+        for r in range(a.rounds):
+            for name, py, cwd in sides:
+                out = Path(tmp) / f"{name}{r}.json"
+                subprocess.run([py, str(here), "--cycles", str(a.cycles), "--controller", a.controller,
+                                "--json-out", str(out)], cwd=str(cwd), check=True)
+                cols.append((f"{name} r{r + 1}", json.loads(out.read_text())))
+    print(f"{a.controller}, {a.cycles} cycles hot per run, O N alternating ({a.baseline_python} vs this checkout); "
+          "median thread CPU per stage, us")
+    print(f"{'':16s}" + "".join(f"{n:>9s}" for n, _ in cols) + f"{'new/old':>9s}")
+    for k in cols[0][1]:
+        old = np.median([c[k] for n, c in cols if n.startswith("old")])
+        new = np.median([c[k] for n, c in cols if n.startswith("new")])
+        fmt = "{:9.2f}"
+        print(f"{k:16s}" + "".join(fmt.format(c[k]) for _, c in cols) + ("" if k == "load" else f"{new / old:9.2f}"))
+
+
+if __name__ == "__main__":
+    main()
