@@ -11,7 +11,7 @@ doorbell goes to the other member as in a run. Thread CPU time per stage (time.t
 preemption by another process is not counted; the figures are medians over the cycles after a warm-up.
 
     python bench/bench_cycle_hot.py [--cycles 20000] [--controller nnasmc-ripple]
-           [--baseline-python OTHER/.venv/bin/python [--rounds 3]]   (O N alternating, one table)
+           [--baseline-python OTHER/.venv/bin/python [--rounds 4]]   (O N N O ..., one table; new/old of the medians)
 """
 
 from __future__ import annotations
@@ -122,8 +122,8 @@ def main() -> None:
     ap.add_argument("--cycles", type=int, default=20_000)
     ap.add_argument("--controller", default="nnasmc-ripple")
     ap.add_argument("--baseline-python", default=None, metavar="PY",
-                    help="run O N alternating: OTHER/.venv/bin/python (from OTHER's directory) and this checkout's")
-    ap.add_argument("--rounds", type=int, default=3)
+                    help="run O N N O ...: OTHER/.venv/bin/python (from OTHER's directory) and this checkout's")
+    ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--json-out", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.baseline_python is None:
@@ -142,12 +142,12 @@ def main() -> None:
     cols: list[tuple[str, dict[str, Any]]] = []
     with tempfile.TemporaryDirectory(prefix="cycle-hot-") as tmp:
         for r in range(a.rounds):
-            for name, py, cwd in sides:
+            for name, py, cwd in (sides if r % 2 == 0 else sides[::-1]):  # O N N O ...: no side always second
                 out = Path(tmp) / f"{name}{r}.json"
                 subprocess.run([py, str(here), "--cycles", str(a.cycles), "--controller", a.controller,
                                 "--json-out", str(out)], cwd=str(cwd), check=True)
                 cols.append((f"{name} r{r + 1}", json.loads(out.read_text())))
-    print(f"{a.controller}, {a.cycles} cycles hot per run, O N alternating ({a.baseline_python} vs this checkout); "
+    print(f"{a.controller}, {a.cycles} cycles hot per run, O N N O ... ({a.baseline_python} vs this checkout); "
           "median thread CPU per stage, us")
     print(f"{'':16s}" + "".join(f"{n:>9s}" for n, _ in cols) + f"{'new/old':>9s}")
     for k in cols[0][1]:
