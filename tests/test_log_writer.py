@@ -1,6 +1,7 @@
 """RunLogger: every channel read back with the mcap reader and protobuf decoders, counts, drops, naming."""
 
 import json
+import struct
 import math
 import threading
 
@@ -107,12 +108,22 @@ def test_fast_message_path_writes_the_same_bytes_as_mcap_add_message(tmp_path):
     for fast in (True, False):
         path, fd = create_log_path(tmp_path / str(fast), "s", "c", 1_700_000_000_000_000_000)
         rf = RunFile(path, fd, start_ns=1_700_000_000_000_000_000, fast=fast)
-        assert (rf._add == rf._w.add_message) is (not fast)
+        assert (rf._add == rf._w.add_message) is (not fast) and (rf._add_rec is None) is (not fast)
         for k in range(3000):
             t = 1_700_000_000_000_000_000 + k * 1_000_000
             rf.can(t, 0x100 + k % 7, bytes([k % 256]) * (k % 9), bool(k % 2), None)
+            # every flag, both stamps, named buses, an FD frame, a DLC beyond the data (the fused record path)
+            data = bytearray([k % 7]) * (k % 65 if k % 11 == 0 else 8)
+            rf.can(t + 1, 0x1ABCDE0 + k % 3 if k % 5 == 0 else 0x201, data, k % 3 == 0, t - 7 if k % 2 else None,
+                   k % 64 if k % 4 else -1, 12 if k % 13 == 0 else -1, ("run-a", "", "vcan0 x")[k % 3])
             rf.truth(t - 5, k * 1e-3, 1.0, 2.0, 0.5)
             rf.cycle(t, cycle_values(k))
+            rf.wheel_command(t + 2, (0.5 * k, -1.0, 2.0, 3.0), (k, -k, 2**33 + k, 3.0)[k % 4])
+            # the ring's tuples, a broadcast status, values the masks change, a numpy row
+            fb = [((k, k + 1, 2, 3), (0, 1, 2, 3), (0, 0, -1, 5)), ((1, 2, 3, 4), 7, (0, 1, 2, 3)),
+                  ((-1, 2**32 + 5, 0, 1), (1, 1, 1, 1), (2**31 + 1, -2**31 - 9, 0, 0)),
+                  (np.arange(4, dtype=np.uint32), (0, 0, 0, 0), (1.0, 2.0, 3.0, 4.0))][k % 4]
+            rf.wheel_feedback(t + 3, (0.1, 0.2, 0.3, k * 1e-3), (1.0, 2.0, 3.0, 4.0), *fb)
             if k % 97 == 0:
                 rf.flush()
         rf.event(t, "info", "end")
@@ -121,7 +132,7 @@ def test_fast_message_path_writes_the_same_bytes_as_mcap_add_message(tmp_path):
     assert blobs[0] == blobs[1]
     with open(tmp_path / "True" / path.name, "rb") as f:
         s = make_reader(f).get_summary()
-    assert s.statistics.message_count == 3000 * 3 + 300 * 3 + 1
+    assert s.statistics.message_count == 3000 * 6 + 300 * 3 + 1
 
 
 def test_log_path_is_sanitised_and_never_overwritten(tmp_path):
@@ -221,6 +232,12 @@ def test_fixed_layout_encoders_are_valid_protobuf(vals, u32, i32, data, can_id, 
     m = schemas.CLASSES["ControlCycle"].FromString(schemas.CONTROL.encode(vals))
     assert m.t_s == vals[1] and list(m.fhat) == vals[36:40] and m.hold == vals[-1]
     # the fast reader and protobuf agree; a message with zeros omitted goes through the fallback
+    for lay, flat in ((schemas.CONTROL, vals), (schemas.WHEEL_COMMAND, (*vals[:4], u32[8]))):  # the fused records
+        assert lay.record_encoder(7)(t, t // 3, *flat) == struct.pack(
+            schemas.MCAP_MESSAGE_HEAD, 5, 22 + lay.size, 7, 0, t, t // 3) + lay.encode(flat)
+    assert schemas.frame_record(2, t, t, can_id, True, data, 5, None, "b") == struct.pack(
+        schemas.MCAP_MESSAGE_HEAD, 5, 22 + len(schemas.encode_frame(t, can_id, True, data, 5, None, "b")), 2, 0, t, t
+    ) + schemas.encode_frame(t, can_id, True, data, 5, None, "b")
     rows = decode_cycles([schemas.CONTROL.encode(vals)] * 2)
     assert rows.tolist() == [list(vals)] * 2
     assert decode_cycles([m.SerializeToString()]).tolist() == [list(vals)]

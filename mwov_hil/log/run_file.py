@@ -193,6 +193,48 @@ def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, i
     return add
 
 
+def fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], None] | None:
+    """`fast_add_message` for a Message record packed whole by the caller (schemas.frame_record,
+    FixedLayout.record_encoder): ``add(channel_id, log_time, record)``, one write and the same bookkeeping.
+    None where `fast_add_message` would fall back to mcap's public add_message."""
+    try:
+        version = importlib_metadata.version("mcap")
+        cb = w._Writer__chunk_builder  # type: ignore[attr-defined]
+        st = w._Writer__statistics  # type: ignore[attr-defined]
+        finalize = w._Writer__finalize_chunk  # type: ignore[attr-defined]
+        rw = cb.record_writer
+        _ = rw._buffer
+    except Exception:
+        return None
+    if version != FAST_PATH_MCAP:
+        return None
+    indices, counts = cb.message_indices, st.channel_message_counts
+
+    def add(channel_id: int, log_time: int, record: bytes) -> None:
+        buf = rw._buffer  # replaced by a new BytesIO whenever a chunk is closed
+        off = buf.tell()
+        buf.write(record)
+        mi = indices.get(channel_id)
+        if mi is None:
+            mi = indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
+        mi.records.append((log_time, off))
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        cb.num_messages += 1
+        if st.message_count == 0 or log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        counts[channel_id] += 1
+        st.message_count += 1
+        if off + len(record) > chunk_size:
+            finalize()
+
+    return add
+
+
 #: the time base of the logs written by this version (run metadata "stamps"); logs without it put the
 #: controller time t_s in ns in publish_time and the wall clock in log_time
 STAMPS = "epoch-run-v2"
@@ -248,6 +290,11 @@ class RunFile:
         self._truth_held: list[tuple[int, float, float, float, float]] = []
         self.truth_after_end = 0
         self._add = fast_add_message(self._w, CHUNK_SIZE) if fast else self._w.add_message
+        #: the per-cycle messages packed with their record head in one go (None: encode, then self._add)
+        self._add_rec = fast_add_record(self._w, CHUNK_SIZE) if fast else None
+        self._rec_cycle = schemas.CONTROL.record_encoder(self.cid[ch.CONTROL])
+        self._rec_cmd = schemas.WHEEL_COMMAND.record_encoder(self.cid[ch.WHEELS_COMMAND])
+        self._rec_fb = schemas.WHEEL_FEEDBACK.record_encoder(self.cid[ch.WHEELS_FEEDBACK])
         self._finished = False
         #: called with (topic, log_time_ns, payload) of every message written: the live Foxglove view
         #: (foxglove_live.FoxgloveLive.put, which never raises)
@@ -305,6 +352,7 @@ class RunFile:
         self._w, cid = self._open_writer(self._stream, self.ros2)
         assert cid == self.cid, "channel ids differ between parts"
         self._add = fast_add_message(self._w, CHUNK_SIZE) if self._fast else self._w.add_message
+        self._add_rec = fast_add_record(self._w, CHUNK_SIZE) if self._fast else None
         self.part_messages = 0
         self.part_first_t_s = None
         for name, values in metadata.items():
@@ -326,6 +374,15 @@ class RunFile:
         self._add(self.cid[topic], t_ns, data, pub_ns)
         if self.tee is not None:
             self.tee(topic, t_ns, data)
+        self.counts[topic] += 1
+        self.messages_written += 1
+        self.part_messages += 1
+
+    def _put_rec(self, topic: str, t_ns: int, record: bytes) -> None:
+        """`_put` of a whole Message record (only where `self._add_rec` is set)."""
+        self._add_rec(self.cid[topic], t_ns, record)  # type: ignore[misc]
+        if self.tee is not None:
+            self.tee(topic, t_ns, record[schemas.MCAP_MESSAGE_HEAD_SIZE:])
         self.counts[topic] += 1
         self.messages_written += 1
         self.part_messages += 1
@@ -376,9 +433,15 @@ class RunFile:
         b = bus_t_ns if bus_t_ns is not None else int(t_ns)
         if flags < 0:
             flags = schemas.F_EXT if can_id > 0x7FF else 0
-        self._put(ch.CAN_TX if tx else ch.CAN_RX, lt,
-                  schemas.encode_frame(b, can_id, bool(tx), bytes(data), flags, None if dlc < 0 else dlc, bus,
-                                       int(t_ns), bus_t_ns is not None), b)
+        if self._add_rec is not None:
+            topic = ch.CAN_TX if tx else ch.CAN_RX
+            self._put_rec(topic, lt, schemas.frame_record(self.cid[topic], lt, b, can_id, bool(tx), bytes(data), flags,
+                                                          None if dlc < 0 else dlc, bus, int(t_ns),
+                                                          bus_t_ns is not None))
+        else:
+            self._put(ch.CAN_TX if tx else ch.CAN_RX, lt,
+                      schemas.encode_frame(b, can_id, bool(tx), bytes(data), flags, None if dlc < 0 else dlc, bus,
+                                           int(t_ns), bus_t_ns is not None), b)
         r2 = self._r2
         if r2 is not None:
             if flags & schemas.F_FD:
@@ -390,18 +453,30 @@ class RunFile:
                 len(data) if dlc < 0 else dlc, bytes(data)), b)
 
     def cycle(self, t_ns: int, values: Sequence[float]) -> None:
-        data = schemas.CONTROL.encode(values)  # first: a malformed record raises before any state changes
-        t_s = float(values[_T])
-        if self.t0_ns is None:
-            self.t0_ns = int(t_ns) - _ns(t_s)
-        lt = self.cycle_ns(t_s)
+        # encoded first: a malformed record raises before any state changes
+        if self._add_rec is not None:
+            t_s = float(values[_T])
+            t0 = int(t_ns) - _ns(t_s) if self.t0_ns is None else self.t0_ns
+            lt = (t0 or 0) + _ns(t_s)  # cycle_ns(t_s) once t0 is set
+            rec: bytes | None = self._rec_cycle(lt, lt, *values)
+            self.t0_ns = t0
+        else:
+            data = schemas.CONTROL.encode(values)
+            rec = None
+            t_s = float(values[_T])
+            if self.t0_ns is None:
+                self.t0_ns = int(t_ns) - _ns(t_s)
+            lt = self.cycle_ns(t_s)
         if self._last_t_s is not None and lt > self._last_run:
             self._period_ns = lt - self._last_run
         self._last_t_s, self._last_wall, self._last_run = t_s, int(t_ns), lt
         if self.part_first_t_s is None:
             self.part_first_t_s = t_s
         self._mapped = max(self._mapped, lt)
-        self._put(ch.CONTROL, lt, data, lt)
+        if rec is not None:
+            self._put_rec(ch.CONTROL, lt, rec)
+        else:
+            self._put(ch.CONTROL, lt, data, lt)
         r2 = self._r2
         if r2 is not None:
             self._put_ros("/joint_states", lt, r2.encode_joint_state(lt, values), lt)
@@ -428,6 +503,13 @@ class RunFile:
 
     def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
         lt = self.run_ns(t_ns)
+        if self._add_rec is not None:
+            try:  # a counter the struct takes as it is: what the mask would give it
+                rec = self._rec_cmd(lt, lt, *torques_nm, counter)
+            except struct.error:
+                rec = self._rec_cmd(lt, lt, *torques_nm, int(counter) & 0xFFFFFFFF)
+            self._put_rec(ch.WHEELS_COMMAND, lt, rec)
+            return
         self._put(ch.WHEELS_COMMAND, lt, schemas.WHEEL_COMMAND.encode((*torques_nm, int(counter) & 0xFFFFFFFF)), lt)
 
     def wheel_feedback(self, t_ns: int, angles_rad: Sequence[float], velocities_rad_s: Sequence[float],
@@ -435,6 +517,19 @@ class RunFile:
         # the wheel states the latest cycle used (the node logs them right after the cycle record)
         lt = self._last_run if self._fb_due else self.run_ns(t_ns)
         self._fb_due = False
+        if self._add_rec is not None:
+            rec = None
+            if type(counters) is tuple and type(status) is tuple and type(age_cycles) is tuple \
+                    and len(counters) == len(status) == len(age_cycles) == 4:
+                try:  # (the ring's records): values the struct takes as they are, which the masks would keep
+                    rec = self._rec_fb(lt, lt, *angles_rad, *velocities_rad_s, *counters, *status, *age_cycles)
+                except struct.error:
+                    pass
+            if rec is None:
+                rec = self._rec_fb(lt, lt, *angles_rad, *velocities_rad_s, *_four_u32(counters), *_four_u32(status),
+                                   *_four_i32(age_cycles))
+            self._put_rec(ch.WHEELS_FEEDBACK, lt, rec)
+            return
         flat = (*angles_rad, *velocities_rad_s, *_four_u32(counters), *_four_u32(status), *_four_i32(age_cycles))
         self._put(ch.WHEELS_FEEDBACK, lt, schemas.WHEEL_FEEDBACK.encode(flat), lt)
 
