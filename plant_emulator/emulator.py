@@ -114,6 +114,13 @@ class PlantEmulator:
         self._send_batch: Callable[[list[can.Message]], None] | None = getattr(bus, "send_batch", None)
         self._send_classic: Callable[[list[tuple[int, bytes]]], None] | None = getattr(bus, "send_classic_batch", None)
         self.devices: DeviceSet = cls(drives, self.dt, limits, self._send, self.on_event, **kw)
+        self.devices.send_many = self._send_many  # type: ignore[method-assign]
+        # the loopback bus's receive without a Message per plain classic frame (a RoutedBus has its own
+        # recv_frames, of pairs: it goes through recv_batch as before)
+        self._recv_frames: Callable[[float], list] | None = (
+            getattr(bus, "recv_frames", None) if hasattr(bus, "frame_message") else None)
+        if self._recv_frames is not None:
+            self.devices.frame_message = bus.frame_message  # type: ignore[union-attr]
         truth = self.cfg.truth_id
         if truth is not None and truth in self.devices.ids():
             raise ValueError(f"ground-truth ID 0x{truth:03X} collides with the {cls.name} drives' IDs; "
@@ -186,12 +193,33 @@ class PlantEmulator:
     def drain(self, now: float, timeout: float = 0.0) -> int:
         """Read every pending frame; returns the number of completed command sets among them."""
         n = 0
+        if self._recv_frames is not None:
+            return self._drain_frames(now, timeout)
         batch = getattr(self.bus, "recv_batch", None)  # the loopback bus: all pending frames, one call
         msgs = batch(timeout) if batch is not None else _recv_all(self.bus, timeout)
         for msg in msgs:
             self.frames_rx += 1
             if self._no_faults or not self.faults.rx_lost(self.t_s):
                 n += self.handle(msg, now)
+        return n
+
+    def _drain_frames(self, now: float, timeout: float) -> int:
+        """`drain` on the loopback bus: its plain classic data frames come as (stamp ns, CAN ID, data), with no
+        Message built, and go to the drivers' `handle_frame`; every other frame is a Message, through `handle`.
+        (A plain classic data frame is none of the frames `handle` counts as other frames.)"""
+        n = 0
+        devices = self.devices
+        for item in self._recv_frames(timeout):  # type: ignore[misc]
+            self.frames_rx += 1
+            if not self._no_faults and self.faults.rx_lost(self.t_s):
+                continue
+            if type(item) is tuple:
+                was = devices.running
+                n += devices.handle_frame(item[1], item[2], now, item[0])
+                if devices.running and not was:
+                    self.faults.armed = True  # frame faults act from the first enable
+            else:
+                n += self.handle(item, now)
         return n
 
     # -- transmit -----------------------------------------------------------------------------
@@ -201,6 +229,16 @@ class PlantEmulator:
             return
         for cid, d in self.faults.tx(can_id, data, self.t_s, self._now):
             self._put(cid, d)
+
+    def _send_many(self, frames: list[tuple[int, bytes]]) -> None:
+        """`_send` of each frame in order (a period's feedback): with no fault injection, classic 11-bit frames
+        and a batch being held for a bus with `send_classic_batch`, straight into the batch."""
+        box = self._outbox
+        if self._no_faults and box is not None and self._send_classic is not None and self.devices.classic_only:
+            box.extend(frames)  # (what _put appends for each: the ids are the drives' 11-bit ones)
+            return
+        for cid, d in frames:
+            self._send(cid, d)
 
     def _put(self, can_id: int, data: bytes, sideband: bool = False) -> None:
         fd, brs = (False, False) if sideband else self.devices.frame_flags(can_id)

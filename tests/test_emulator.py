@@ -205,3 +205,58 @@ def test_a_periods_feedback_goes_out_in_one_batch_on_the_loopback_bus():
         eb.shutdown()
         hb.shutdown()
         shutil.rmtree(base, ignore_errors=True)
+
+
+def test_the_loopback_drain_without_messages_takes_every_frame_as_the_message_drain_does():
+    """On the loopback bus the emulator's drain takes plain classic frames as (stamp, ID, data), with no Message:
+    over the same frames (enable, commands, a bad CRC, a short frame, an unknown ID, extended, remote and error
+    frames, a disable) it counts, rejects, steps and answers exactly as the Message drain (recv_batch) does."""
+    import shutil
+    import tempfile
+
+    good = encode_torque_command(TorqueCommand((0.5, -0.25, 0.125, 1.0), 1))
+    script = [
+        can.Message(arbitration_id=HOST_COMMAND_ID, data=encode_host_command(HostCommand(Command.ENABLE, 0xF, 0)),
+                    is_extended_id=False),
+        can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, data=good, is_extended_id=False),
+        can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, data=good[:-1] + bytes([good[-1] ^ 0xFF]),
+                    is_extended_id=False),  # bad CRC
+        can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, data=good[:5], is_extended_id=False),  # short
+        can.Message(arbitration_id=0x555, data=b"\x01\x02", is_extended_id=False),  # not the drivers'
+        can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, data=good, is_extended_id=True),
+        can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, is_remote_frame=True, dlc=8, is_extended_id=False),
+        can.Message(arbitration_id=0x4, is_error_frame=True, data=bytes(8), is_extended_id=False),
+        can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, data=encode_torque_command(TorqueCommand((2.0, 0, 0, 0), 2)),
+                    is_extended_id=False),
+        can.Message(arbitration_id=HOST_COMMAND_ID, data=encode_host_command(HostCommand(Command.DISABLE, 0x2, 1)),
+                    is_extended_id=False),
+    ]
+    runs = []
+    for message_path in (False, True):
+        base = tempfile.mkdtemp(prefix="lbd-")
+        eb = can.Bus(interface="loopback", channel="d", base_dir=base)
+        hb = can.Bus(interface="loopback", channel="d", base_dir=base, backlog=1000)
+        try:
+            emu = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig())
+            assert emu._recv_frames is not None
+            if message_path:
+                emu._recv_frames = None  # the drain as it was: recv_batch's Messages, through handle()
+            hb.recv_batch(0.0)
+            out = []
+            for k, msg in enumerate(script):
+                hb.send(msg)
+                done = emu.drain(1.0 + k * 1e-3)
+                emu.advance(1)
+                emu.send_feedback()
+                out.append((done, [(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)]))
+            d = emu.devices
+            runs.append((out, emu.frames_rx, emu.other_frames, d.rx_rejected, emu.steps, list(emu.plant.state),
+                         [(x.state, x.faults, x.torque_cmd_nm, x.rx_errors) for x in d.drivers], d.last_cmd_wall))
+        finally:
+            eb.shutdown()
+            hb.shutdown()
+            shutil.rmtree(base, ignore_errors=True)
+    assert runs[0] == runs[1]
+    out, rx, other, rejected, steps = runs[0][:5]
+    assert rx == len(script) and other == 3 and rejected == 3 and steps > 0
+    assert [done for done, _ in out] == [0, 1, 0, 0, 0, 0, 0, 0, 1, 0]

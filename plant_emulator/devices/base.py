@@ -119,6 +119,25 @@ class DeviceSet(abc.ABC):
     def handle(self, msg: can.Message, now: float) -> bool:
         """Take one received frame; True when it completed a command set. Never raises."""
 
+    #: set by the emulator on the loopback bus: the Message a (stamp ns, CAN ID, data) frame stands for
+    frame_message: Callable[[int, int, bytes], can.Message] | None = None
+    #: every frame these drivers send is a classic 11-bit data frame (`frame_flags` is never overridden for FD)
+    classic_only: ClassVar[bool] = False
+
+    def handle_frame(self, can_id: int, data: bytes, now: float, stamp_ns: int) -> bool:
+        """`handle` of a plain classic 11-bit data frame given as its ID and data (bus stamp `stamp_ns`). Default:
+        the Message it stands for, through `handle`; a twin may take the bytes directly (the same checks)."""
+        make = self.frame_message
+        if make is None:
+            return self.handle(can.Message(timestamp=stamp_ns / 1e9, arbitration_id=can_id, data=data,
+                                           is_extended_id=False, is_rx=True), now)
+        return self.handle(make(stamp_ns, can_id, data), now)
+
+    def send_many(self, frames: list[tuple[int, bytes]]) -> None:
+        """`send` of each (CAN ID, data) in order; the emulator replaces it with one that batches them."""
+        for cid, d in frames:
+            self.send(cid, d)
+
     @abc.abstractmethod
     def tick(self, now: float, k: int) -> None:
         """Once per plant period in real time: watchdogs, timed frames."""

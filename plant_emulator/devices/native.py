@@ -112,6 +112,7 @@ class NativeDriver:
 
 class NativeDevices(DeviceSet):
     name = "native"
+    classic_only = True
 
     @classmethod
     def emulator_options(cls, cfg: Any) -> dict[str, Any]:
@@ -150,7 +151,10 @@ class NativeDevices(DeviceSet):
 
     # -- receive --------------------------------------------------------------------------------
     def handle(self, msg: can.Message, now: float) -> bool:
-        m = self.decoder.decode(msg.arbitration_id, bytes(msg.data))
+        return self.handle_frame(msg.arbitration_id, bytes(msg.data), now, 0)
+
+    def handle_frame(self, can_id: int, data: bytes, now: float, stamp_ns: int) -> bool:
+        m = self.decoder.decode(can_id, data)
         if m is None:
             self.rx_rejected += 1
             for d in self.drivers:
@@ -200,12 +204,14 @@ class NativeDevices(DeviceSet):
     # -- transmit -------------------------------------------------------------------------------
     def send_feedback(self, q_rad: Sequence[float], w_rad_s: Sequence[float], k: int,
                       glitch: dict[int, float] | None = None) -> None:
-        sign, enc, ids, counters, send = self.wheel_map.sign, self._fb_encode, self._fb_ids, self.fb_counters, self.send
+        sign, enc, ids, counters = self.wheel_map.sign, self._fb_encode, self._fb_ids, self.fb_counters
+        frames = []
         for i, d in enumerate(self.drivers):
             angle = sign[i] * q_rad[i]
             if glitch and i in glitch:
                 angle += glitch[i]  # a wild value with a valid CRC
-            send(ids[i], enc[i](angle, sign[i] * w_rad_s[i], int(d.feedback_status()), counters[i].next()))
+            frames.append((ids[i], enc[i](angle, sign[i] * w_rad_s[i], int(d.feedback_status()), counters[i].next())))
+        self.send_many(frames)  # the four in one go (the emulator batches them for the bus)
 
     def send_status(self) -> None:
         for i, d in enumerate(self.drivers):
