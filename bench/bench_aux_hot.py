@@ -1,0 +1,166 @@
+"""Hot CPU per 1 kHz cycle of the two helper processes' own work: the log writer thread and the plant emulator.
+
+- writer: the log writer thread's work for one cycle of the realistic mix (5 CAN frames, a cycle record, a
+  command, a feedback record, truth at 100 Hz, the poses derived from the cycle): RunLogger's handlers, the
+  RunFile encoders and chunk writes, the bus-load meter, a chunk flush every 50 cycles, run synchronously
+  in this thread (thread CPU time; no thread hand-off, no ring).
+- emulator: one real-time period of the plant emulator in process on a loopback bus: the drain of the
+  host's torque command, the watchdog tick, the plant step and the four feedback frames sent (thread CPU).
+
+Run: python bench/bench_aux_hot.py [--cycles 5000] [--rounds 3] [--baseline-python OTHER/.venv/bin/python]
+     (with --baseline-python: O N alternating, each side in its own process from its own checkout's directory,
+     so that it runs its own code; one table of medians per round)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import struct
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+
+def writer_us(cycles: int) -> float:
+    """Median over 3 blocks of the writer thread's CPU per cycle (us)."""
+    from mwov_hil.log.synthetic import cycle_values
+    from mwov_hil.log.writer import RunLogger, start_run_file
+
+    with tempfile.TemporaryDirectory(prefix="aux-hot-") as d:
+        rf = start_run_file(Path(d), "bench", "nnasmc", mode="hil", config={}, attachments={}, has_nn=True,
+                            start_ns=time.time_ns())
+        start = threading.Thread.start
+        threading.Thread.start = lambda self: None  # type: ignore[method-assign]  # the writer loop runs here
+        try:
+            log = RunLogger(rf, max_queue=1 << 22, idle_s=1.0)
+        finally:
+            threading.Thread.start = start  # type: ignore[method-assign]
+        pack = struct.Struct("<4h").pack
+        q = log._q
+        out = []
+        for block in range(4):
+            t0 = time.time_ns()
+            for k in range(block * cycles, (block + 1) * cycles):  # the ring's records, as the drain queues them
+                now = t0 + k * 1_000_000
+                v = cycle_values(k)
+                log.can(now, 0x100, pack(1, 2, 3, 4), True, None, 0, 8, "run-x")
+                for i in range(4):
+                    log.can(now, 0x201 + i, pack(k & 0x7FFF, i, 0, 0), False, now, 0, 8, "run-x")
+                log.cycle(now, v)
+                log.wheel_command(now, v[28:32], k)
+                log.wheel_feedback(now, v[8:12], v[12:16], (k, k, k, k), (1, 1, 1, 1), (0, 0, 0, 0))
+                if k % 10 == 0:
+                    log.truth(now, v[1], v[2], v[3], v[4])
+            c0 = time.thread_time()
+            n = 0
+            while q:
+                item = q.popleft()
+                item[0](*item[1:])
+                n += 1
+                if n % 400 == 0:  # ~50 cycles: the 50 ms flush
+                    rf.flush()
+            rf.flush()
+            if block:  # (the first block warms up)
+                out.append((time.thread_time() - c0) / cycles * 1e6)
+        rf.finish()
+        import atexit
+
+        atexit.unregister(log._atexit)
+    return statistics.median(out)
+
+
+def emulator_us(cycles: int) -> float:
+    """Mean thread CPU of one emulator period after a warm-up fifth (us)."""
+    import can
+
+    from mwov_hil.bus.loopback import LoopbackBus
+    from mwov_hil.protocol import (
+        HOST_COMMAND_ID,
+        WHEEL_TORQUE_CMD_ID,
+        Command,
+        HostCommand,
+        RollingCounter,
+        TorqueCommand,
+        encode_host_command,
+        encode_torque_command,
+    )
+    from mwov_hil.scenarios import load_scenario
+    from plant_emulator.emulator import EmulatorConfig, PlantEmulator
+
+    base = tempfile.mkdtemp(prefix="aux-")
+    ch = "e" + uuid.uuid4().hex[:6]
+    host, dev = LoopbackBus(channel=ch, base_dir=base), LoopbackBus(channel=ch, base_dir=base)
+    try:
+        emu = PlantEmulator(dev, load_scenario("case2"), EmulatorConfig())
+        host.send(can.Message(arbitration_id=HOST_COMMAND_ID, is_extended_id=False,
+                              data=encode_host_command(HostCommand(Command.ENABLE, 0xF, 0))))
+        emu.drain(time.perf_counter())
+        host.recv_batch(0.0)
+        c = RollingCounter()
+        clock = time.thread_time_ns
+        per = []
+        for k in range(cycles):
+            host.send(can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, is_extended_id=False,
+                                  data=encode_torque_command(TorqueCommand((0.1, 0.2, -0.1, 0.05), c.next()))))
+            now = time.perf_counter()
+            emu._now = now
+            t0 = clock()
+            emu.drain(now)
+            emu.devices.tick(now, k)
+            emu.advance(1)
+            emu.send_feedback(None)
+            per.append((clock() - t0) / 1e3)
+            host.recv_batch(0.0)
+        assert emu.devices.rx_rejected == 0 and emu.steps == cycles
+        return statistics.fmean(per[cycles // 5:])
+    finally:
+        host.shutdown()
+        dev.shutdown()
+        import shutil
+
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", type=int, default=5000)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--baseline-python", default=None, metavar="PY")
+    ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.json:
+        print(json.dumps({"writer": writer_us(a.cycles), "emulator": emulator_us(a.cycles)}))
+        return
+    here = Path(__file__).absolute()
+    sides = [("new", sys.executable, here.parents[1])]
+    if a.baseline_python:
+        sides.insert(0, ("old", a.baseline_python, Path(a.baseline_python).absolute().parents[2]))
+    rows: dict[str, list[dict[str, float]]] = {n: [] for n, _, _ in sides}
+    for _ in range(a.rounds):
+        for name, py, cwd in sides:
+            out = subprocess.run([py, str(here), "--cycles", str(a.cycles), "--json"], cwd=str(cwd), check=True,
+                                 capture_output=True, text=True).stdout
+            rows[name].append(json.loads(out.strip().splitlines()[-1]))
+    with open("/proc/loadavg") as f:
+        load = f.read().split()[0]
+    print(f"hot CPU per 1 kHz cycle, us (thread CPU; {a.cycles} cycles, {a.rounds} rounds"
+          f"{', O N alternating' if a.baseline_python else ''}; load {load} at the end)")
+    print(f"{'':10s}" + "".join(f"{f'{n} r{r + 1}':>10s}" for n in rows for r in range(a.rounds))
+          + "".join(f"{f'{n} med':>10s}" for n in rows) + ("   new/old" if a.baseline_python else ""))
+    for key in ("writer", "emulator"):
+        med = {n: statistics.median(x[key] for x in v) for n, v in rows.items()}
+        line = f"{key:10s}" + "".join(f"{x[key]:10.1f}" for v in rows.values() for x in v)
+        line += "".join(f"{m:10.1f}" for m in med.values())
+        if a.baseline_python:
+            line += f"{med['new'] / med['old']:10.2f}"
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
