@@ -12,6 +12,7 @@ preemption by another process is not counted; the figures are medians over the c
 
     python bench/bench_cycle_hot.py [--cycles 20000] [--controller nnasmc-ripple]
            [--baseline-python OTHER/.venv/bin/python [--rounds 4]]   (O N N O ..., one table; new/old of the medians)
+           [--ab]   (this checkout's receive, command and cycle record against the way before, in one process)
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import os
+import struct
 import subprocess
 import sys
 import tempfile
@@ -117,6 +119,135 @@ def run(cycles: int, controller: str) -> dict[str, float]:
     return out
 
 
+def ab(cycles: int) -> None:
+    """This checkout's receive, command and cycle record against the way each was before, in one process,
+    interleaved cycle by cycle (alternating which goes first): robust to other work on the CPUs, which moves two
+    separate processes' figures by more than these changes do. Before: the native drive's poll over FrameIO.recv
+    (a can.Message per frame) and decode_batch; FrameIO.send through send_classic_batch of one frame; the cycle
+    record packed from its 50 values (ProcessRunLogger.cycle). Each pair is checked to have done the same."""
+    import statistics
+
+    from mwov_hil.bus.loopback import LoopbackBus
+    from mwov_hil.drives.config import DriveConfig, WheelMap
+    from mwov_hil.drives.io import FrameIO
+    from mwov_hil.drives.native import NativeDrive
+    from mwov_hil.drives.truth import TruthTap
+    from mwov_hil.log.process_logger import ProcessRunLogger
+    from mwov_hil.log.ring import Ring
+    from mwov_hil.protocol import (DRIVER_STATUS_IDS, WHEEL_FEEDBACK_IDS, DriverFault, DriverState, DriverStatus,
+                                   FeedbackStatus, WheelFeedback, encode_driver_status, encode_wheel_feedback)
+    from mwov_hil.protocol.codec import encode_ground_truth_pose
+    from mwov_hil.protocol.messages import GroundTruthPose
+    from mwov_hil.records import CYCLE_FIELDS
+
+    class BeforePoll(NativeDrive):
+        def poll(self, timeout_s: float, cycle: int) -> int:  # drives/native.py's poll as it was (Messages)
+            assert self.io is not None
+            self._cycle = cycle
+            msgs = self.io.recv(timeout_s)
+            n = 0
+            sign, wheel_of = self.wheel_map.sign, self._wheel_of_node
+            for m in self.decoder.decode_batch(msgs) if msgs else ():
+                if m is None:
+                    continue
+                n += 1
+                if isinstance(m, WheelFeedback):
+                    i = wheel_of[m.node]
+                    s = sign[i]
+                    un = self.unwrap[i]
+                    if self.accept_sample(i, s * un.peek(m.angle_rad), s * m.velocity_rad_s, cycle, counter=m.counter):
+                        un.update(m.angle_rad)
+                        self.fb_status[i] = m.status
+                        self._judge(i)
+                elif isinstance(m, DriverStatus):
+                    i = wheel_of[m.node]
+                    self.status[i] = m
+                    self.heartbeats[i] += 1
+                    self.heartbeat_at[i] = self.clock()
+                    self.heartbeat_cycle[i] = cycle
+                    self._judge(i)
+            return n
+
+    base = tempfile.mkdtemp(prefix="cyc-ab-")
+    ch = f"ab{os.getpid()}"
+    emu = LoopbackBus(ch, base_dir=base)
+    cfg = DriveConfig("native", WheelMap(ids=(1, 2, 3, 4)), {"check_protocol": True, "liveness_s": 0.5})
+    sides: list[tuple[Any, ...]] = []
+    nf = len(CYCLE_FIELDS)
+    row_fmt = struct.Struct(f"@{nf}d")
+    for before in (True, False):
+        bus = LoopbackBus(ch, backlog=256, base_dir=base)
+        ring = Ring.create()
+        log = ProcessRunLogger(None, ring, None)  # type: ignore[arg-type]
+        tap = TruthTap(lambda x, y, p, log=log: log.truth(1, 0.0, x, y, p)).tap
+        io = FrameIO(bus, on_frame=log.can, taps={0x300: tap})
+        if before and hasattr(io, "_classic1"):
+            io._classic1 = None
+        drive = (BeforePoll if before else NativeDrive)(io, cfg, 0.001)
+        block = np.zeros((200, nf))
+        packed = None if before else getattr(log, "cycle_packed", None)
+        sides.append((drive, bus, ring, log, memoryview(block.data).cast("B"), before, packed))
+        for _ in range(3):
+            bus.recv(0.0)
+    emu.recv(0.001)  # (the command's doorbell rings it)
+    st = [DriverStatus(n, DriverState.ENABLED, DriverFault(0), 30, 24.0, 0x2910, 0, 0) for n in (1, 2, 3, 4)]
+    thread = time.thread_time_ns
+    t: dict[str, list[list[int]]] = {s: [[], []] for s in ("poll", "write", "record")}
+    u = [0.1234, -0.5, 0.75, -1.25]
+    row = tuple(0.37 * i for i in range(nf))
+    try:
+        for k in range(cycles):
+            frames = [(WHEEL_FEEDBACK_IDS[n - 1], encode_wheel_feedback(
+                WheelFeedback(n, 0.002 * k * n % 800.0, 2.0 * n, FeedbackStatus(0), k & 0xF))) for n in (1, 2, 3, 4)]
+            if k % 10 == 0:
+                frames.append((0x300, encode_ground_truth_pose(GroundTruthPose(0.001 * k, 0.2, 0.3, (k // 10) & 0xF))))
+            if k % 100 == 0:
+                frames += [(DRIVER_STATUS_IDS[n - 1], encode_driver_status(dataclasses.replace(
+                    st[n - 1], counter=(k // 100) & 0xF))) for n in (1, 2, 3, 4)]
+            emu.send_classic_batch(frames)
+            emu._drain_doorbells()
+            for j in ((0, 1) if k % 2 == 0 else (1, 0)):
+                drive, bus, ring, log, blk, before, packed = sides[j]
+                if ring.backlog > 2000:
+                    ring.take()
+                    ring.release()
+                t0 = thread()
+                drive.poll(0.0, k)
+                t1 = thread()
+                drive.write(u)
+                t2 = thread()
+                at = (k % 200) * row_fmt.size
+                row_fmt.pack_into(blk, at, *row)
+                if packed is None:
+                    log.cycle(1, row)
+                else:
+                    packed(1, blk[at:at + row_fmt.size])
+                t3 = thread()
+                for name, v in (("poll", t1 - t0), ("write", t2 - t1), ("record", t3 - t2)):
+                    t[name][0 if before else 1].append(v)
+        a, b = sides[0][0], sides[1][0]
+        ca, cb = a.decoder.counters, b.decoder.counters  # (each also reads the other's commands: unknown IDs)
+        assert (ca.accepted, ca.stale, ca.out_of_order, ca.skipped) == (cb.accepted, cb.stale, cb.out_of_order,
+                                                                         cb.skipped) and ca.accepted >= 4 * cycles
+        assert [(w.angle_rad, w.velocity_rad_s, w.counter) for w in a.wheels] == [
+            (w.angle_rad, w.velocity_rad_s, w.counter) for w in b.wheels]
+        assert abs(sides[0][2].q[3] - sides[1][2].q[3]) <= 1  # as many log records (but the other's last command)
+    finally:
+        for side in sides:
+            side[1].shutdown()
+            side[2].close()
+        emu.shutdown()
+    warm = cycles // 10
+    print(f"this checkout against the way before, interleaved in one process, {cycles} cycles, median thread CPU, us "
+          f"(load {os.getloadavg()[0]:.2f})")
+    print(f"{'':34s}{'before':>9s}{'now':>9s}{'now/before':>12s}")
+    what = {"poll": "poll (receive, log, decode)", "write": "write (encode, send, log)",
+            "record": "cycle record (pack, log ring)"}
+    for name, (old, new) in t.items():
+        mo, mn = statistics.median(old[warm:]) / 1e3, statistics.median(new[warm:]) / 1e3
+        print(f"  {what[name]:32s}{mo:9.2f}{mn:9.2f}{mn / mo:12.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cycles", type=int, default=20_000)
@@ -124,8 +255,13 @@ def main() -> None:
     ap.add_argument("--baseline-python", default=None, metavar="PY",
                     help="run O N N O ...: OTHER/.venv/bin/python (from OTHER's directory) and this checkout's")
     ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--ab", action="store_true",
+                    help="this checkout's receive, command and cycle record against the way before, in one process")
     ap.add_argument("--json-out", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.ab:
+        ab(a.cycles)
+        return
     if a.baseline_python is None:
         res = run(a.cycles, a.controller)
         if a.json_out:
@@ -149,12 +285,13 @@ def main() -> None:
                 cols.append((f"{name} r{r + 1}", json.loads(out.read_text())))
     print(f"{a.controller}, {a.cycles} cycles hot per run, O N N O ... ({a.baseline_python} vs this checkout); "
           "median thread CPU per stage, us")
-    print(f"{'':16s}" + "".join(f"{n:>9s}" for n, _ in cols) + f"{'new/old':>9s}")
+    # new/old of the rounds' medians, and of their minima (the round least disturbed by other work on the CPUs)
+    print(f"{'':16s}" + "".join(f"{n:>9s}" for n, _ in cols) + f"{'new/old':>9s}{'of min':>8s}")
     for k in cols[0][1]:
-        old = np.median([c[k] for n, c in cols if n.startswith("old")])
-        new = np.median([c[k] for n, c in cols if n.startswith("new")])
-        fmt = "{:9.2f}"
-        print(f"{k:16s}" + "".join(fmt.format(c[k]) for _, c in cols) + ("" if k == "load" else f"{new / old:9.2f}"))
+        olds = [c[k] for n, c in cols if n.startswith("old")]
+        news = [c[k] for n, c in cols if n.startswith("new")]
+        ratios = "" if k == "load" else f"{np.median(news) / np.median(olds):9.2f}{min(news) / min(olds):8.2f}"
+        print(f"{k:16s}" + "".join(f"{c[k]:9.2f}" for _, c in cols) + ratios)
 
 
 if __name__ == "__main__":
