@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import struct
 import subprocess
 import sys
@@ -110,6 +111,7 @@ def run(cycles: int, controller: str) -> dict[str, float]:
         emu.shutdown()
         ctl.shutdown()
         ring.close()
+        shutil.rmtree(base, ignore_errors=True)
     warm = cycles // 10
     out = {s: float(np.median(v[warm:])) / 1e3 for s, v in acc.items()}
     total = sum(v[warm:] for v in acc.values())
@@ -237,6 +239,7 @@ def ab(cycles: int) -> None:
             side[1].shutdown()
             side[2].close()
         emu.shutdown()
+        shutil.rmtree(base, ignore_errors=True)
     warm = cycles // 10
     print(f"this checkout against the way before, interleaved in one process, {cycles} cycles, median thread CPU, us "
           f"(load {os.getloadavg()[0]:.2f})")
