@@ -26,6 +26,8 @@ fast 1,000-run sweeps (the same runs, joined on run_id).
     # one row, exact only, three rounds, two older trees beside this one (no overhead / fixed-cost parts):
     python bench/bench_sweep_math.py --older-python OLDER/bin/python --old-python OLD/bin/python \
         --rows 1000 --maths exact --repeat 3 --no-extras
+    # the per-chunk overhead and the fixed cost (part by part, old and new) alone:
+    python bench/bench_sweep_math.py --old-python OLD/bin/python --extras-only
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 ROOT = Path(__file__).resolve().parent.parent
 CTL = "nnasmc-robust"
@@ -240,10 +242,11 @@ print(json.dumps(T))
 """
 
 
-def fixed_parts(spec: Path, out: Path, math_: str) -> dict[str, tuple[float, float]]:
+def fixed_parts(spec: Path, out: Path, math_: str, python: str | None = None) -> dict[str, tuple[float, float]]:
     """The fixed cost of a command, part by part (wall, CPU of the parent), in a fresh interpreter
-    doing what `mwov-hil sweep` does; the workers' CPU is not in it (they run 2 runs of 10 ms)."""
-    r = subprocess.run([sys.executable, "-c", FIXED_PARTS, str(spec), str(out), math_], capture_output=True,
+    (`python`: another tree's) doing what `mwov-hil sweep` does; the workers' and the figure
+    process's CPU are not in it (the workers run 2 runs of 10 ms)."""
+    r = subprocess.run([python or sys.executable, "-c", FIXED_PARTS, str(spec), str(out), math_], capture_output=True,
                        text=True, check=True, cwd=spec.parent)
     return {k: tuple(v) for k, v in json.loads(r.stdout.strip().splitlines()[-1]).items()}
 
@@ -271,6 +274,48 @@ def worst_difference(exact_dir: Path, fast_dir: Path) -> tuple[float, str, int]:
     return worst, where, n
 
 
+def extras(a: argparse.Namespace, variants: Sequence[tuple[str, str | None, str | None]],
+           sizes: Sequence[tuple[int, float]]) -> None:
+    """The per-chunk overhead and the fixed cost of a command, part by part."""
+    cd = sizes[min(1, len(sizes) - 1)][1]
+    print(f"\nPer-chunk overhead: one chunk of {a.chunk} runs of {cd:g} s in one process (CPU s):")
+    for m in ("exact", "fast"):
+        t = chunk_overhead(a.chunk, cd, a.chunk, m)
+        over = sum(v for k, v in t.items() if k != "kernel")
+        parts = ", ".join(f"{k} {v:.3f}" for k, v in t.items())
+        print(f"  {m:5s}: {parts}; overhead {over:.3f} s = {over / (over + t['kernel']) * 100:.1f} % of the chunk")
+    with tempfile.TemporaryDirectory() as td:
+        tmp = Path(td)
+        tiny = spec_file(tmp, 2, 0.01, 1)
+        print(f"\nFixed cost of a command: 2 runs of 10 ms ({a.workers} workers, Parquet, summary, plots, worst runs), "
+              "5 rounds with the trees alternated, median (min), wall s / CPU s of the command, its workers and "
+              "its figure process:")
+        fx: dict[str, list[dict[str, Any]]] = {name: [] for name, _, _ in variants}
+        for i in range(5):
+            for name, mth, tree in variants:
+                fx[name].append(command(tiny, tmp / f"t{i}", a.workers, mth, tree))
+        for name, _, _ in variants:
+            ws, cs = [r["wall_s"] for r in fx[name]], [r["cpu_s"] for r in fx[name]]
+            print(f"  {name:9s}: wall {statistics.median(ws):5.2f} ({min(ws):4.2f}) s, "
+                  f"CPU {statistics.median(cs):5.2f} ({min(cs):4.2f}) s")
+        trees = ([("old", a.old_python)] if a.old_python else []) + [("new", None)]
+        fparts: dict[str, list[dict[str, tuple[float, float]]]] = {name: [] for name, _ in trees}
+        for i in range(3):  # the trees alternated, so they share the load of the moment
+            for name, py in trees:
+                fparts[name].append(fixed_parts(tiny, tmp / f"p{name}{i}", "exact", py))
+        keys = list(dict.fromkeys(k for name, _ in trees for k in fparts[name][0]))
+        print("  its parts (exact, in one fresh interpreter doing what the command does, median of 3; wall s / CPU s "
+              "of the parent, in the order they run):")
+        print(f"    {'':44s}" + "".join(f"{name:>15s}" for name, _ in trees))
+        for k in keys:
+            cells = []
+            for name, _ in trees:
+                ps = [p[k] for p in fparts[name] if k in p]
+                cells.append(f"{statistics.median(p[0] for p in ps):6.2f} / {statistics.median(p[1] for p in ps):4.2f}"
+                             if ps else f"{'-':>13s}")
+            print(f"    {k:44s}" + "".join(f"{c:>15s}" for c in cells))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--old-python", default=None, help="an interpreter importing the code to compare with (exact only)")
@@ -287,6 +332,8 @@ def main() -> None:
     ap.add_argument("--maths", nargs="+", default=("exact", "fast"), choices=("exact", "fast"),
                     help="the new tree's arithmetics to time (default both)")
     ap.add_argument("--no-extras", action="store_true", help="the table only (no per-chunk overhead, no fixed cost)")
+    ap.add_argument("--extras-only", action="store_true",
+                    help="the per-chunk overhead and the fixed cost only (no table, no tolerance; ~2 min)")
     a = ap.parse_args()
     from mwov_hil.control.batch.jit import NUMBA_VERSION
 
@@ -305,6 +352,10 @@ def main() -> None:
         [("old exact", None, a.old_python)] if a.old_python else []) + [
         (m, m, None) for m in ("exact", "fast") if m in a.maths
     ]
+    if a.extras_only:
+        extras(a, variants, sizes)
+        print(f"\nload after: {load()}")
+        return
     res: dict[tuple[str, int], list[dict[str, Any]]] = {}
     dirs: dict[tuple[str, int], Path] = {}
     with tempfile.TemporaryDirectory() as td:
@@ -370,27 +421,7 @@ def main() -> None:
     if a.no_extras:
         print(f"\nload after: {load()}")
         return
-    cd = sizes[min(1, len(sizes) - 1)][1]
-    print(f"\nPer-chunk overhead: one chunk of {a.chunk} runs of {cd:g} s in one process (CPU s):")
-    for m in ("exact", "fast"):
-        t = chunk_overhead(a.chunk, cd, a.chunk, m)
-        over = sum(v for k, v in t.items() if k != "kernel")
-        parts = ", ".join(f"{k} {v:.3f}" for k, v in t.items())
-        print(f"  {m:5s}: {parts}; overhead {over:.3f} s = {over / (over + t['kernel']) * 100:.1f} % of the chunk")
-    with tempfile.TemporaryDirectory() as td:
-        tmp = Path(td)
-        tiny = spec_file(tmp, 2, 0.01, 1)
-        print(f"\nFixed cost of a command: 2 runs of 10 ms ({a.workers} workers, Parquet, summary, plots, worst runs), "
-              "median of 3, wall s / CPU s of the command and its workers:")
-        for name, m, tree in variants:
-            fx = [command(tiny, tmp / f"t{i}", a.workers, m, tree) for i in range(3)]
-            print(f"  {name:9s}: wall {statistics.median(r['wall_s'] for r in fx):5.2f} s, "
-                  f"CPU {statistics.median(r['cpu_s'] for r in fx):5.2f} s")
-        parts = [fixed_parts(tiny, tmp / f"p{i}", "exact") for i in range(3)]
-        print("  its parts (exact, in one fresh interpreter doing what the command does; wall s / CPU s):")
-        for k in parts[0]:
-            print(f"    {k:40s} {statistics.median(p[k][0] for p in parts):5.2f} / "
-                  f"{statistics.median(p[k][1] for p in parts):5.2f}")
+    extras(a, variants, sizes)
     print(f"\nload after: {load()}")
 
 
