@@ -1,13 +1,12 @@
 """The sweep's figures drawn by a process forked before the compiled engines load (Linux).
 
-Why: importing matplotlib and drawing the first figure (fonts) cost ~0.5 s of CPU, which the command
-paid on one core after the last chunk, with the other core idle. The figure process is forked once
-the spec is read and the store opened (pyarrow is imported by then); it imports matplotlib and the
-plotting code and draws a small figure into memory (the font cache) while the parent loads the
-compiled engines on the other core, then waits. Once the runs are combined, the parent sends it the
-runs table and the summary (send) and writes the worst runs meanwhile; the figure process draws
-the same figures with the same function (`plots.write_plots`), into the same files. Without fork
-(not Linux) the parent draws them.
+Why: importing matplotlib costs ~0.5 s of CPU, which the command paid on one core after the last
+chunk, with the other core idle. The figure process is forked once the spec is read and the store
+opened (pyarrow is imported by then); it imports matplotlib and the plotting code while the parent
+loads the compiled engines on the other core, then waits. Once the runs are combined, the parent
+sends it the runs table and the summary (send) and writes the worst runs meanwhile; the figure
+process draws the same figures with the same function (`plots.write_plots`), into the same files.
+Without fork (not Linux) the parent draws them.
 
 The process ignores SIGINT (the parent, which gets the Ctrl-C, ends it) and ends when the parent
 sends None or its pipe closes.
@@ -25,17 +24,11 @@ from mwov_hil.sweep.spec import SweepError, SweepSpec
 
 
 def _warm() -> None:
-    """What the first figure of a fresh interpreter pays once: the imports, and a text drawn (fonts)."""
-    import io
-
+    """What the first figure of a fresh interpreter pays before drawing: matplotlib's import (a warm-up
+    draw was measured too: it cost ~0.2 s of CPU to save less than half of that at the draw)."""
     from mwov_hil.sweep.plots import _plt
 
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(1.0, 1.0))
-    ax.set_yscale("log")
-    ax.set_title("warm", fontsize=8)
-    fig.savefig(io.BytesIO(), dpi=20)
-    plt.close(fig)
+    _plt()
 
 
 def _serve(conn: Any) -> None:
