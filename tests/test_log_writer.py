@@ -108,7 +108,7 @@ def test_fast_message_path_writes_the_same_bytes_as_mcap_add_message(tmp_path):
     for fast in (True, False):
         path, fd = create_log_path(tmp_path / str(fast), "s", "c", 1_700_000_000_000_000_000)
         rf = RunFile(path, fd, start_ns=1_700_000_000_000_000_000, fast=fast)
-        assert (rf._add == rf._w.add_message) is (not fast) and (rf._add_rec is None) is (not fast)
+        assert (rf._add == rf._w.add_message) is (not fast) and (rf._put_rec is None) is (not fast)
         for k in range(3000):
             t = 1_700_000_000_000_000_000 + k * 1_000_000
             rf.can(t, 0x100 + k % 7, bytes([k % 256]) * (k % 9), bool(k % 2), None)

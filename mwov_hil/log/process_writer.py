@@ -36,15 +36,23 @@ def _reply(obj: dict) -> None:
         pass
 
 
+#: a CAN record's bus-name field (with its length) -> the name: a run has one or two
+_BUS_NAMES: dict[tuple[bytes, int], str] = {}
+
+
 def drain(ring: Ring, log, limit: int = 20_000) -> int:
     mm = ring.mm
     recs = ring.take(limit)
+    names = _BUS_NAMES
     for rtype, off in recs:
         if rtype == T_CAN:
             t, cid, tx, n, bt, data, flags, dlc, nb, name = F_CAN.unpack_from(mm, off)
-            log.can(
-                t, cid, data[:n], bool(tx), None if bt < 0 else bt, flags, dlc, name[:nb].decode("utf-8", "replace")
-            )
+            bus = names.get((name, nb))
+            if bus is None:
+                bus = name[:nb].decode("utf-8", "replace")
+                if len(names) < 64:
+                    names[(name, nb)] = bus
+            log.can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, flags, dlc, bus)
         elif rtype == T_CYCLE:
             v = F_CYCLE.unpack_from(mm, off)
             log.cycle(v[0], v[1:])

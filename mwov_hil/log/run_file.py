@@ -193,10 +193,11 @@ def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, i
     return add
 
 
-def fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], None] | None:
-    """`fast_add_message` for a Message record packed whole by the caller (schemas.frame_record,
-    FixedLayout.record_encoder): ``add(channel_id, log_time, record)``, one write and the same bookkeeping.
-    None where `fast_add_message` would fall back to mcap's public add_message."""
+def fast_put_record(w: Writer, chunk_size: int, rf: "RunFile") -> Callable[[str, int, bytes], None] | None:
+    """`RunFile._put` of a Message record packed whole by the caller (schemas.frame_record,
+    FixedLayout.record_encoder): ``put(topic, log_time, record)``: `fast_add_message`'s chunk bookkeeping
+    with one write, then the RunFile's tee and counts, in one call. None where `fast_add_message` would fall
+    back to mcap's public add_message."""
     try:
         version = importlib_metadata.version("mcap")
         cb = w._Writer__chunk_builder  # type: ignore[attr-defined]
@@ -208,9 +209,11 @@ def fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], N
         return None
     if version != FAST_PATH_MCAP:
         return None
-    indices, counts = cb.message_indices, st.channel_message_counts
+    indices, counts, cids, topic_counts = cb.message_indices, st.channel_message_counts, rf.cid, rf.counts
+    head = schemas.MCAP_MESSAGE_HEAD_SIZE
 
-    def add(channel_id: int, log_time: int, record: bytes) -> None:
+    def put(topic: str, log_time: int, record: bytes) -> None:
+        channel_id = cids[topic]
         buf = rw._buffer  # replaced by a new BytesIO whenever a chunk is closed
         off = buf.tell()
         buf.write(record)
@@ -231,8 +234,13 @@ def fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], N
         st.message_count += 1
         if off + len(record) > chunk_size:
             finalize()
+        if rf.tee is not None:
+            rf.tee(topic, log_time, record[head:])
+        topic_counts[topic] += 1
+        rf.messages_written += 1
+        rf.part_messages += 1
 
-    return add
+    return put
 
 
 #: the time base of the logs written by this version (run metadata "stamps"); logs without it put the
@@ -290,8 +298,8 @@ class RunFile:
         self._truth_held: list[tuple[int, float, float, float, float]] = []
         self.truth_after_end = 0
         self._add = fast_add_message(self._w, CHUNK_SIZE) if fast else self._w.add_message
-        #: the per-cycle messages packed with their record head in one go (None: encode, then self._add)
-        self._add_rec = fast_add_record(self._w, CHUNK_SIZE) if fast else None
+        #: `_put` of the per-cycle messages packed with their record head in one go (None: encode, then _put)
+        self._put_rec = fast_put_record(self._w, CHUNK_SIZE, self) if fast else None
         self._rec_cycle = schemas.CONTROL.record_encoder(self.cid[ch.CONTROL])
         self._rec_cmd = schemas.WHEEL_COMMAND.record_encoder(self.cid[ch.WHEELS_COMMAND])
         self._rec_fb = schemas.WHEEL_FEEDBACK.record_encoder(self.cid[ch.WHEELS_FEEDBACK])
@@ -352,7 +360,7 @@ class RunFile:
         self._w, cid = self._open_writer(self._stream, self.ros2)
         assert cid == self.cid, "channel ids differ between parts"
         self._add = fast_add_message(self._w, CHUNK_SIZE) if self._fast else self._w.add_message
-        self._add_rec = fast_add_record(self._w, CHUNK_SIZE) if self._fast else None
+        self._put_rec = fast_put_record(self._w, CHUNK_SIZE, self) if self._fast else None
         self.part_messages = 0
         self.part_first_t_s = None
         for name, values in metadata.items():
@@ -374,15 +382,6 @@ class RunFile:
         self._add(self.cid[topic], t_ns, data, pub_ns)
         if self.tee is not None:
             self.tee(topic, t_ns, data)
-        self.counts[topic] += 1
-        self.messages_written += 1
-        self.part_messages += 1
-
-    def _put_rec(self, topic: str, t_ns: int, record: bytes) -> None:
-        """`_put` of a whole Message record (only where `self._add_rec` is set)."""
-        self._add_rec(self.cid[topic], t_ns, record)  # type: ignore[misc]
-        if self.tee is not None:
-            self.tee(topic, t_ns, record[schemas.MCAP_MESSAGE_HEAD_SIZE:])
         self.counts[topic] += 1
         self.messages_written += 1
         self.part_messages += 1
@@ -433,7 +432,7 @@ class RunFile:
         b = bus_t_ns if bus_t_ns is not None else int(t_ns)
         if flags < 0:
             flags = schemas.F_EXT if can_id > 0x7FF else 0
-        if self._add_rec is not None:
+        if self._put_rec is not None:
             topic = ch.CAN_TX if tx else ch.CAN_RX
             self._put_rec(topic, lt, schemas.frame_record(self.cid[topic], lt, b, can_id, bool(tx), bytes(data), flags,
                                                           None if dlc < 0 else dlc, bus, int(t_ns),
@@ -454,7 +453,7 @@ class RunFile:
 
     def cycle(self, t_ns: int, values: Sequence[float]) -> None:
         # encoded first: a malformed record raises before any state changes
-        if self._add_rec is not None:
+        if self._put_rec is not None:
             t_s = float(values[_T])
             t0 = int(t_ns) - _ns(t_s) if self.t0_ns is None else self.t0_ns
             lt = (t0 or 0) + _ns(t_s)  # cycle_ns(t_s) once t0 is set
@@ -474,7 +473,7 @@ class RunFile:
             self.part_first_t_s = t_s
         self._mapped = max(self._mapped, lt)
         if rec is not None:
-            self._put_rec(ch.CONTROL, lt, rec)
+            self._put_rec(ch.CONTROL, lt, rec)  # type: ignore[misc]  # (set whenever rec is)
         else:
             self._put(ch.CONTROL, lt, data, lt)
         r2 = self._r2
@@ -503,7 +502,7 @@ class RunFile:
 
     def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
         lt = self.run_ns(t_ns)
-        if self._add_rec is not None:
+        if self._put_rec is not None:
             try:  # a counter the struct takes as it is: what the mask would give it
                 rec = self._rec_cmd(lt, lt, *torques_nm, counter)
             except struct.error:
@@ -517,7 +516,7 @@ class RunFile:
         # the wheel states the latest cycle used (the node logs them right after the cycle record)
         lt = self._last_run if self._fb_due else self.run_ns(t_ns)
         self._fb_due = False
-        if self._add_rec is not None:
+        if self._put_rec is not None:
             rec = None
             if type(counters) is tuple and type(status) is tuple and type(age_cycles) is tuple \
                     and len(counters) == len(status) == len(age_cycles) == 4:
