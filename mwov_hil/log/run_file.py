@@ -145,59 +145,10 @@ class _PackedMessageIndex(MessageIndex):
         stream.finish_record()
 
 
-def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
-    """`w.add_message` without its per-message Message object and field-by-field writes.
-
-    mcap 1.6.0's add_message costs ~3.3 us per message, the largest part of the writer thread's
-    time at 1 kHz; this closure does the same bookkeeping (chunk buffer, message index, chunk and
-    file statistics, size-triggered chunk close) with one struct.pack, ~1.8 us. It reaches into the
-    Writer's private state, so it is used only with FAST_PATH_MCAP; tests check that it writes the same
-    bytes as add_message. Any other mcap version gets the public add_message.
-    """
-    try:
-        version = importlib_metadata.version("mcap")
-        cb = w._Writer__chunk_builder  # type: ignore[attr-defined]
-        st = w._Writer__statistics  # type: ignore[attr-defined]
-        finalize = w._Writer__finalize_chunk  # type: ignore[attr-defined]
-        rw = cb.record_writer
-        _ = rw._buffer
-    except Exception:
-        return w.add_message
-    if version != FAST_PATH_MCAP:
-        return w.add_message
-    indices, counts, pack = cb.message_indices, st.channel_message_counts, _MSG_HEAD.pack
-
-    def add(channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
-        buf = rw._buffer  # replaced by a new BytesIO whenever a chunk is closed
-        off = buf.tell()
-        buf.write(pack(5, 22 + len(data), channel_id, 0, log_time, publish_time))
-        buf.write(data)
-        mi = indices.get(channel_id)
-        if mi is None:
-            mi = indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
-        mi.records.append((log_time, off))
-        if cb.num_messages == 0 or log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        cb.num_messages += 1
-        if st.message_count == 0 or log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        counts[channel_id] += 1
-        st.message_count += 1
-        if buf.tell() > chunk_size:
-            finalize()
-
-    return add
-
-
-def fast_put_record(w: Writer, chunk_size: int, rf: "RunFile") -> Callable[[str, int, bytes], None] | None:
-    """`RunFile._put` of a Message record packed whole by the caller (schemas.frame_record,
-    FixedLayout.record_encoder): ``put(topic, log_time, record)``: `fast_add_message`'s chunk bookkeeping
-    with one write, then the RunFile's tee and counts, in one call. None where `fast_add_message` would fall
-    back to mcap's public add_message."""
+def _fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], None] | None:
+    """``add(channel_id, log_time, record)``: a whole Message record (head included) into the open chunk with
+    mcap 1.6.0's bookkeeping (chunk buffer, message index, chunk and file statistics, size-triggered chunk
+    close), reaching into the Writer's private state; None with any other mcap version."""
     try:
         version = importlib_metadata.version("mcap")
         cb = w._Writer__chunk_builder  # type: ignore[attr-defined]
@@ -209,11 +160,9 @@ def fast_put_record(w: Writer, chunk_size: int, rf: "RunFile") -> Callable[[str,
         return None
     if version != FAST_PATH_MCAP:
         return None
-    indices, counts, cids, topic_counts = cb.message_indices, st.channel_message_counts, rf.cid, rf.counts
-    head = schemas.MCAP_MESSAGE_HEAD_SIZE
+    indices, counts = cb.message_indices, st.channel_message_counts
 
-    def put(topic: str, log_time: int, record: bytes) -> None:
-        channel_id = cids[topic]
+    def add(channel_id: int, log_time: int, record: bytes) -> None:
         buf = rw._buffer  # replaced by a new BytesIO whenever a chunk is closed
         off = buf.tell()
         buf.write(record)
@@ -234,6 +183,41 @@ def fast_put_record(w: Writer, chunk_size: int, rf: "RunFile") -> Callable[[str,
         st.message_count += 1
         if off + len(record) > chunk_size:
             finalize()
+
+    return add
+
+
+def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
+    """`w.add_message` without its per-message Message object and field-by-field writes.
+
+    mcap 1.6.0's add_message costs ~3.3 us per message, the largest part of the writer thread's
+    time at 1 kHz; this closure does the same bookkeeping (`_fast_add_record`) with one struct.pack of
+    the record's head, ~1.8 us. It reaches into the Writer's private state, so it is used only with
+    FAST_PATH_MCAP; tests check that it writes the same bytes as add_message. Any other mcap version gets
+    the public add_message.
+    """
+    add_record = _fast_add_record(w, chunk_size)
+    if add_record is None:
+        return w.add_message
+    pack = _MSG_HEAD.pack
+
+    def add(channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
+        add_record(channel_id, log_time, pack(5, 22 + len(data), channel_id, 0, log_time, publish_time) + data)
+
+    return add
+
+
+def fast_put_record(w: Writer, chunk_size: int, rf: "RunFile") -> Callable[[str, int, bytes], None] | None:
+    """`RunFile._put` of a Message record packed whole by the caller (schemas.frame_record,
+    FixedLayout.record_encoder): ``put(topic, log_time, record)``, `_fast_add_record` then the RunFile's tee
+    and counts. None where `fast_add_message` would fall back to mcap's public add_message."""
+    add_record = _fast_add_record(w, chunk_size)
+    if add_record is None:
+        return None
+    cids, topic_counts, head = rf.cid, rf.counts, schemas.MCAP_MESSAGE_HEAD_SIZE
+
+    def put(topic: str, log_time: int, record: bytes) -> None:
+        add_record(cids[topic], log_time, record)
         if rf.tee is not None:
             rf.tee(topic, log_time, record[head:])
         topic_counts[topic] += 1
