@@ -145,58 +145,10 @@ class _PackedMessageIndex(MessageIndex):
         stream.finish_record()
 
 
-def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
-    """`w.add_message` without its per-message Message object and field-by-field writes.
-
-    mcap 1.6.0's add_message costs ~3.3 us per message, the largest part of the writer thread's
-    time at 1 kHz; this closure does the same bookkeeping (chunk buffer, message index, chunk and
-    file statistics, size-triggered chunk close) with one struct.pack, ~1.8 us. It reaches into the
-    Writer's private state, so it is used only with FAST_PATH_MCAP; tests check that it writes the same
-    bytes as add_message. Any other mcap version gets the public add_message.
-    """
-    try:
-        version = importlib_metadata.version("mcap")
-        cb = w._Writer__chunk_builder  # type: ignore[attr-defined]
-        st = w._Writer__statistics  # type: ignore[attr-defined]
-        finalize = w._Writer__finalize_chunk  # type: ignore[attr-defined]
-        rw = cb.record_writer
-        _ = rw._buffer
-    except Exception:
-        return w.add_message
-    if version != FAST_PATH_MCAP:
-        return w.add_message
-    indices, counts, pack = cb.message_indices, st.channel_message_counts, _MSG_HEAD.pack
-
-    def add(channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
-        buf = rw._buffer  # replaced by a new BytesIO whenever a chunk is closed
-        off = buf.tell()
-        buf.write(pack(5, 22 + len(data), channel_id, 0, log_time, publish_time))
-        buf.write(data)
-        mi = indices.get(channel_id)
-        if mi is None:
-            mi = indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
-        mi.records.append((log_time, off))
-        if cb.num_messages == 0 or log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        cb.num_messages += 1
-        if st.message_count == 0 or log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        counts[channel_id] += 1
-        st.message_count += 1
-        if buf.tell() > chunk_size:
-            finalize()
-
-    return add
-
-
-def fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], None] | None:
-    """`fast_add_message` for a Message record packed whole by the caller (schemas.frame_record,
-    FixedLayout.record_encoder): ``add(channel_id, log_time, record)``, one write and the same bookkeeping.
-    None where `fast_add_message` would fall back to mcap's public add_message."""
+def _fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], None] | None:
+    """``add(channel_id, log_time, record)``: a whole Message record (head included) into the open chunk with
+    mcap 1.6.0's bookkeeping (chunk buffer, message index, chunk and file statistics, size-triggered chunk
+    close), reaching into the Writer's private state; None with any other mcap version."""
     try:
         version = importlib_metadata.version("mcap")
         cb = w._Writer__chunk_builder  # type: ignore[attr-defined]
@@ -233,6 +185,46 @@ def fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], N
             finalize()
 
     return add
+
+
+def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
+    """`w.add_message` without its per-message Message object and field-by-field writes.
+
+    mcap 1.6.0's add_message costs ~3.3 us per message, the largest part of the writer thread's
+    time at 1 kHz; this closure does the same bookkeeping (`_fast_add_record`) with one struct.pack of
+    the record's head, ~1.8 us. It reaches into the Writer's private state, so it is used only with
+    FAST_PATH_MCAP; tests check that it writes the same bytes as add_message. Any other mcap version gets
+    the public add_message.
+    """
+    add_record = _fast_add_record(w, chunk_size)
+    if add_record is None:
+        return w.add_message
+    pack = _MSG_HEAD.pack
+
+    def add(channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
+        add_record(channel_id, log_time, pack(5, 22 + len(data), channel_id, 0, log_time, publish_time) + data)
+
+    return add
+
+
+def fast_put_record(w: Writer, chunk_size: int, rf: "RunFile") -> Callable[[str, int, bytes], None] | None:
+    """`RunFile._put` of a Message record packed whole by the caller (schemas.frame_record,
+    FixedLayout.record_encoder): ``put(topic, log_time, record)``, `_fast_add_record` then the RunFile's tee
+    and counts. None where `fast_add_message` would fall back to mcap's public add_message."""
+    add_record = _fast_add_record(w, chunk_size)
+    if add_record is None:
+        return None
+    cids, topic_counts, head = rf.cid, rf.counts, schemas.MCAP_MESSAGE_HEAD_SIZE
+
+    def put(topic: str, log_time: int, record: bytes) -> None:
+        add_record(cids[topic], log_time, record)
+        if rf.tee is not None:
+            rf.tee(topic, log_time, record[head:])
+        topic_counts[topic] += 1
+        rf.messages_written += 1
+        rf.part_messages += 1
+
+    return put
 
 
 #: the time base of the logs written by this version (run metadata "stamps"); logs without it put the
@@ -290,8 +282,8 @@ class RunFile:
         self._truth_held: list[tuple[int, float, float, float, float]] = []
         self.truth_after_end = 0
         self._add = fast_add_message(self._w, CHUNK_SIZE) if fast else self._w.add_message
-        #: the per-cycle messages packed with their record head in one go (None: encode, then self._add)
-        self._add_rec = fast_add_record(self._w, CHUNK_SIZE) if fast else None
+        #: `_put` of the per-cycle messages packed with their record head in one go (None: encode, then _put)
+        self._put_rec = fast_put_record(self._w, CHUNK_SIZE, self) if fast else None
         self._rec_cycle = schemas.CONTROL.record_encoder(self.cid[ch.CONTROL])
         self._rec_cmd = schemas.WHEEL_COMMAND.record_encoder(self.cid[ch.WHEELS_COMMAND])
         self._rec_fb = schemas.WHEEL_FEEDBACK.record_encoder(self.cid[ch.WHEELS_FEEDBACK])
@@ -352,7 +344,7 @@ class RunFile:
         self._w, cid = self._open_writer(self._stream, self.ros2)
         assert cid == self.cid, "channel ids differ between parts"
         self._add = fast_add_message(self._w, CHUNK_SIZE) if self._fast else self._w.add_message
-        self._add_rec = fast_add_record(self._w, CHUNK_SIZE) if self._fast else None
+        self._put_rec = fast_put_record(self._w, CHUNK_SIZE, self) if self._fast else None
         self.part_messages = 0
         self.part_first_t_s = None
         for name, values in metadata.items():
@@ -374,15 +366,6 @@ class RunFile:
         self._add(self.cid[topic], t_ns, data, pub_ns)
         if self.tee is not None:
             self.tee(topic, t_ns, data)
-        self.counts[topic] += 1
-        self.messages_written += 1
-        self.part_messages += 1
-
-    def _put_rec(self, topic: str, t_ns: int, record: bytes) -> None:
-        """`_put` of a whole Message record (only where `self._add_rec` is set)."""
-        self._add_rec(self.cid[topic], t_ns, record)  # type: ignore[misc]
-        if self.tee is not None:
-            self.tee(topic, t_ns, record[schemas.MCAP_MESSAGE_HEAD_SIZE:])
         self.counts[topic] += 1
         self.messages_written += 1
         self.part_messages += 1
@@ -433,7 +416,7 @@ class RunFile:
         b = bus_t_ns if bus_t_ns is not None else int(t_ns)
         if flags < 0:
             flags = schemas.F_EXT if can_id > 0x7FF else 0
-        if self._add_rec is not None:
+        if self._put_rec is not None:
             topic = ch.CAN_TX if tx else ch.CAN_RX
             self._put_rec(topic, lt, schemas.frame_record(self.cid[topic], lt, b, can_id, bool(tx), bytes(data), flags,
                                                           None if dlc < 0 else dlc, bus, int(t_ns),
@@ -454,7 +437,7 @@ class RunFile:
 
     def cycle(self, t_ns: int, values: Sequence[float]) -> None:
         # encoded first: a malformed record raises before any state changes
-        if self._add_rec is not None:
+        if self._put_rec is not None:
             t_s = float(values[_T])
             t0 = int(t_ns) - _ns(t_s) if self.t0_ns is None else self.t0_ns
             lt = (t0 or 0) + _ns(t_s)  # cycle_ns(t_s) once t0 is set
@@ -474,7 +457,7 @@ class RunFile:
             self.part_first_t_s = t_s
         self._mapped = max(self._mapped, lt)
         if rec is not None:
-            self._put_rec(ch.CONTROL, lt, rec)
+            self._put_rec(ch.CONTROL, lt, rec)  # type: ignore[misc]  # (set whenever rec is)
         else:
             self._put(ch.CONTROL, lt, data, lt)
         r2 = self._r2
@@ -503,7 +486,7 @@ class RunFile:
 
     def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
         lt = self.run_ns(t_ns)
-        if self._add_rec is not None:
+        if self._put_rec is not None:
             try:  # a counter the struct takes as it is: what the mask would give it
                 rec = self._rec_cmd(lt, lt, *torques_nm, counter)
             except struct.error:
@@ -517,7 +500,7 @@ class RunFile:
         # the wheel states the latest cycle used (the node logs them right after the cycle record)
         lt = self._last_run if self._fb_due else self.run_ns(t_ns)
         self._fb_due = False
-        if self._add_rec is not None:
+        if self._put_rec is not None:
             rec = None
             if type(counters) is tuple and type(status) is tuple and type(age_cycles) is tuple \
                     and len(counters) == len(status) == len(age_cycles) == 4:
