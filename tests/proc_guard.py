@@ -97,3 +97,16 @@ class ProcessGuard:
             except OSError:
                 pass
         return out
+
+
+# `python -c WITH_SIGINT MODULE ARGS...` runs `python -m MODULE ARGS...` with SIGINT's default handler set
+# in the child. A tool that stops on KeyboardInterrupt only (python-can's can.logger) never stops on SIGINT
+# when it inherits SIGINT ignored, as every child of a non-interactive shell's background job does, and
+# Python then installs no handler of its own.
+WITH_SIGINT = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+               "sys.argv = sys.argv[1:]; runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)")
+
+
+def python_m_with_sigint(python: str, module: str, *args: str) -> list[str]:
+    """The argv of `python -m module args...` that stops on SIGINT whatever disposition it inherits."""
+    return [python, "-c", WITH_SIGINT, module, *args]

@@ -24,6 +24,7 @@ import can
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from proc_guard import python_m_with_sigint
 
 from mwov_hil.bus.loopback import (
     CAN_MTU,
@@ -630,8 +631,6 @@ def test_no_tcp_or_udp_socket_while_frames_flow(bus_factory):
 
 
 # -- python-can's tools -----------------------------------------------------------------------------
-_WITH_SIGINT = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-                "sys.argv = sys.argv[1:]; runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)")
 
 
 def test_python_can_logger_and_player_work_on_it(tmp_path, base):
@@ -639,7 +638,7 @@ def test_python_can_logger_and_player_work_on_it(tmp_path, base):
     out = tmp_path / "seen.log"
     # can.logger stops (and closes its file) on KeyboardInterrupt only. A child inherits SIGINT ignored
     # from a shell's background job, and Python then installs no handler: set it in the child itself.
-    logger = subprocess.Popen([PY, "-c", _WITH_SIGINT, "can.logger", "-i", "loopback", "-c", "tools", "-f", str(out)],
+    logger = subprocess.Popen(python_m_with_sigint(PY, "can.logger", "-i", "loopback", "-c", "tools", "-f", str(out)),
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     try:
         with can.Bus(interface="loopback", channel="tools", base_dir=base) as b:

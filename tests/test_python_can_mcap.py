@@ -15,6 +15,7 @@ from pathlib import Path
 import can
 import pytest
 from inproc import cli
+from proc_guard import python_m_with_sigint
 
 from mwov_hil.log.python_can_io import McapReader, McapWriter
 
@@ -110,7 +111,8 @@ def test_can_logger_records_a_live_run_and_can_player_plays_it_into_another_bus(
     procs: list[subprocess.Popen] = []
 
     def logger(channel: str, out: Path) -> subprocess.Popen:
-        lp = subprocess.Popen([PY, "-m", "can.logger", "-i", "loopback", "-c", channel, "-f", str(out)],
+        # (SIGINT stops it: its default handler, set in the child whatever disposition the child inherits)
+        lp = subprocess.Popen(python_m_with_sigint(PY, "can.logger", "-i", "loopback", "-c", channel, "-f", str(out)),
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
         procs.append(lp)
         deadline = time.monotonic() + 60
