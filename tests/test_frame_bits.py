@@ -346,3 +346,18 @@ def test_frame_io_recv_frames_logs_taps_and_counts_as_recv(tmp_path, wait):
     assert [(m.arbitration_id, bytes(m.data), m.timestamp, m.is_rx, m.channel, m.dlc) for m in tapped[1]] == [
         (m.arbitration_id, bytes(m.data), m.timestamp, m.is_rx, m.channel, m.dlc) for m in tapped[0]] and tapped[0]
     assert ios[1].counters() == ios[0].counters()
+
+
+def test_a_failing_receive_is_counted_and_said_sparingly(tmp_path):
+    """A bus whose receive raises (a loopback member shut down under the reader) gives no frames: recv and
+    recv_frames count each failure and say so at the 1st and 10th only, never raising into the loop."""
+    bus = can.Bus(interface="loopback", channel="gone", base_dir=str(tmp_path))
+    events: list[tuple[str, str]] = []
+    fio = FrameIO(bus, on_event=lambda level, text: events.append((level, text)))
+    assert fio._raw is not None  # the loopback bus's short path is the one under test for recv_frames
+    bus.shutdown()
+    for i in range(12):
+        assert (fio.recv(0.0) if i % 2 else fio.recv_frames(0.0)) == []
+    assert fio.recv_errors == 12 and fio.frames_rx == 0
+    assert [level for level, _ in events] == ["error", "error"]
+    assert events[0][1].startswith("CAN receive failed (1 so far): ") and "(10 so far)" in events[1][1]

@@ -209,15 +209,19 @@ class FrameIO:
                     msgs.append(m)
                     m = self.bus.recv(0.0)
         except (can.CanError, OSError) as e:
-            self.recv_errors += 1
-            if self.recv_errors in (1, 10, 100, 1000):
-                self.on_event("error", f"CAN receive failed ({self.recv_errors} so far): {_first_line(e)}")
+            self._recv_failed(e)
         if self._rx_dropped is not None:
             self._check_rx_dropped()
         if not msgs:
             return msgs
         self.frames_rx += len(msgs)
         return self._take(msgs)
+
+    def _recv_failed(self, e: Exception) -> None:
+        """Count a failed receive; say so at the 1st, 10th, 100th and 1000th (a bus gone bad must not flood the log)."""
+        self.recv_errors += 1
+        if self.recv_errors in (1, 10, 100, 1000):
+            self.on_event("error", f"CAN receive failed ({self.recv_errors} so far): {_first_line(e)}")
 
     def recv_frames(self, timeout_s: float = 0.0) -> list[tuple[int, bytes]]:
         """`recv`, with the frames for the drive as (CAN ID, data bytes): the same frames, logged, tapped and counted
@@ -230,9 +234,7 @@ class FrameIO:
         try:
             items = raw(timeout_s)
         except (can.CanError, OSError) as e:
-            self.recv_errors += 1
-            if self.recv_errors in (1, 10, 100, 1000):
-                self.on_event("error", f"CAN receive failed ({self.recv_errors} so far): {_first_line(e)}")
+            self._recv_failed(e)
         if self._rx_dropped is not None:
             self._check_rx_dropped()
         if not items:
