@@ -35,6 +35,25 @@ import numpy as np
 STAGES = ("poll", "read", "step", "write", "record")
 
 
+def _cycle_frames(k: int, st: list[Any]) -> list[tuple[int, bytes]]:
+    """The frames the emulator puts on the bus in cycle k: four wheel feedbacks, the ground truth every 10th
+    cycle, the four driver statuses every 100th (the native twin's cadence). Built before a cycle's timing starts.
+    (Imported here: --baseline-python runs this file with the other checkout's package.)"""
+    from mwov_hil.protocol import (DRIVER_STATUS_IDS, WHEEL_FEEDBACK_IDS, FeedbackStatus, WheelFeedback,
+                                   encode_driver_status, encode_wheel_feedback)
+    from mwov_hil.protocol.codec import encode_ground_truth_pose
+    from mwov_hil.protocol.messages import GroundTruthPose
+
+    frames = [(WHEEL_FEEDBACK_IDS[n - 1], encode_wheel_feedback(
+        WheelFeedback(n, 0.002 * k * n % 800.0, 2.0 * n, FeedbackStatus(0), k & 0xF))) for n in (1, 2, 3, 4)]
+    if k % 10 == 0:
+        frames.append((0x300, encode_ground_truth_pose(GroundTruthPose(0.001 * k, 0.2, 0.3, (k // 10) & 0xF))))
+    if k % 100 == 0:
+        frames += [(DRIVER_STATUS_IDS[n - 1], encode_driver_status(dataclasses.replace(
+            st[n - 1], counter=(k // 100) & 0xF))) for n in (1, 2, 3, 4)]
+    return frames
+
+
 def run(cycles: int, controller: str) -> dict[str, float]:
     from mwov_hil.bus.loopback import LoopbackBus
     from mwov_hil.drives.config import DriveConfig, WheelMap
@@ -43,10 +62,7 @@ def run(cycles: int, controller: str) -> dict[str, float]:
     from mwov_hil.drives.truth import TruthTap
     from mwov_hil.log.process_logger import ProcessRunLogger
     from mwov_hil.log.ring import Ring
-    from mwov_hil.protocol import (DRIVER_STATUS_IDS, WHEEL_FEEDBACK_IDS, DriverFault, DriverState, DriverStatus,
-                                   FeedbackStatus, WheelFeedback, encode_driver_status, encode_wheel_feedback)
-    from mwov_hil.protocol.codec import encode_ground_truth_pose
-    from mwov_hil.protocol.messages import GroundTruthPose
+    from mwov_hil.protocol import DriverFault, DriverState, DriverStatus
     from mwov_hil.runtime.recorder import Recorder
     from mwov_hil.scenarios import load_scenario
     from mwov_hil.scenarios.build import build_stack
@@ -77,15 +93,7 @@ def run(cycles: int, controller: str) -> dict[str, float]:
     dt = sc.dt
     try:
         for k in range(cycles):
-            c = k & 0xF
-            frames = [(WHEEL_FEEDBACK_IDS[n - 1], encode_wheel_feedback(
-                WheelFeedback(n, 0.002 * k * n % 800.0, 2.0 * n, FeedbackStatus(0), c))) for n in (1, 2, 3, 4)]
-            if k % 10 == 0:
-                frames.append((0x300, encode_ground_truth_pose(GroundTruthPose(0.001 * k, 0.2, 0.3, (k // 10) & 0xF))))
-            if k % 100 == 0:
-                frames += [(DRIVER_STATUS_IDS[n - 1], encode_driver_status(dataclasses.replace(
-                    st[n - 1], counter=(k // 100) & 0xF))) for n in (1, 2, 3, 4)]
-            emu.send_classic_batch(frames)
+            emu.send_classic_batch(_cycle_frames(k, st))
             emu._drain_doorbells()
             if ring.backlog > 2000:
                 ring.take()
@@ -136,10 +144,7 @@ def ab(cycles: int) -> None:
     from mwov_hil.drives.truth import TruthTap
     from mwov_hil.log.process_logger import ProcessRunLogger
     from mwov_hil.log.ring import Ring
-    from mwov_hil.protocol import (DRIVER_STATUS_IDS, WHEEL_FEEDBACK_IDS, DriverFault, DriverState, DriverStatus,
-                                   FeedbackStatus, WheelFeedback, encode_driver_status, encode_wheel_feedback)
-    from mwov_hil.protocol.codec import encode_ground_truth_pose
-    from mwov_hil.protocol.messages import GroundTruthPose
+    from mwov_hil.protocol import DriverFault, DriverState, DriverStatus, WheelFeedback
     from mwov_hil.records import CYCLE_FIELDS
 
     class BeforePoll(NativeDrive):
@@ -199,14 +204,7 @@ def ab(cycles: int) -> None:
     row = tuple(0.37 * i for i in range(nf))
     try:
         for k in range(cycles):
-            frames = [(WHEEL_FEEDBACK_IDS[n - 1], encode_wheel_feedback(
-                WheelFeedback(n, 0.002 * k * n % 800.0, 2.0 * n, FeedbackStatus(0), k & 0xF))) for n in (1, 2, 3, 4)]
-            if k % 10 == 0:
-                frames.append((0x300, encode_ground_truth_pose(GroundTruthPose(0.001 * k, 0.2, 0.3, (k // 10) & 0xF))))
-            if k % 100 == 0:
-                frames += [(DRIVER_STATUS_IDS[n - 1], encode_driver_status(dataclasses.replace(
-                    st[n - 1], counter=(k // 100) & 0xF))) for n in (1, 2, 3, 4)]
-            emu.send_classic_batch(frames)
+            emu.send_classic_batch(_cycle_frames(k, st))
             emu._drain_doorbells()
             for j in ((0, 1) if k % 2 == 0 else (1, 0)):
                 drive, bus, ring, log, blk, before, packed = sides[j]
