@@ -132,9 +132,10 @@ def run(cycles: int, controller: str) -> dict[str, float]:
 def ab(cycles: int) -> None:
     """This checkout's receive, command and cycle record against the way each was before, in one process,
     interleaved cycle by cycle (alternating which goes first): robust to other work on the CPUs, which moves two
-    separate processes' figures by more than these changes do. Before: the native drive's poll over FrameIO.recv
-    (a can.Message per frame) and decode_batch; FrameIO.send through send_classic_batch of one frame; the cycle
-    record packed from its 50 values (ProcessRunLogger.cycle). Each pair is checked to have done the same."""
+    separate processes' figures by more than these changes do. Before: the native drive's poll by its Python path
+    alone (FrameDecoder.decode_pairs, AngleUnwrapper, Plausibility: no compiled feedback step); the command and
+    the cycle record as they are (the same code on both sides: the noise floor). Each pair is checked to have done
+    the same."""
     import statistics
 
     from mwov_hil.bus.loopback import LoopbackBus
@@ -144,59 +145,33 @@ def ab(cycles: int) -> None:
     from mwov_hil.drives.truth import TruthTap
     from mwov_hil.log.process_logger import ProcessRunLogger
     from mwov_hil.log.ring import Ring
-    from mwov_hil.protocol import DriverFault, DriverState, DriverStatus, WheelFeedback
+    from mwov_hil.protocol import DriverFault, DriverState, DriverStatus
     from mwov_hil.records import CYCLE_FIELDS
 
-    class BeforePoll(NativeDrive):
-        def poll(self, timeout_s: float, cycle: int) -> int:  # drives/native.py's poll as it was (Messages)
-            assert self.io is not None
-            self._cycle = cycle
-            msgs = self.io.recv(timeout_s)
-            n = 0
-            sign, wheel_of = self.wheel_map.sign, self._wheel_of_node
-            for m in self.decoder.decode_batch(msgs) if msgs else ():
-                if m is None:
-                    continue
-                n += 1
-                if isinstance(m, WheelFeedback):
-                    i = wheel_of[m.node]
-                    s = sign[i]
-                    un = self.unwrap[i]
-                    if self.accept_sample(i, s * un.peek(m.angle_rad), s * m.velocity_rad_s, cycle, counter=m.counter):
-                        un.update(m.angle_rad)
-                        self.fb_status[i] = m.status
-                        self._judge(i)
-                elif isinstance(m, DriverStatus):
-                    i = wheel_of[m.node]
-                    self.status[i] = m
-                    self.heartbeats[i] += 1
-                    self.heartbeat_at[i] = self.clock()
-                    self.heartbeat_cycle[i] = cycle
-                    self._judge(i)
-            return n
-
     base = tempfile.mkdtemp(prefix="cyc-ab-")
-    ch = f"ab{os.getpid()}"
-    emu = LoopbackBus(ch, base_dir=base)
+    # one channel a side, each with its emulator member: a side reads its four feedback frames (and sidebands) and
+    # nothing of the other side's
+    emus = [LoopbackBus(f"ab{os.getpid()}-{j}", base_dir=base) for j in (0, 1)]
     cfg = DriveConfig("native", WheelMap(ids=(1, 2, 3, 4)), {"check_protocol": True, "liveness_s": 0.5})
     sides: list[tuple[Any, ...]] = []
     nf = len(CYCLE_FIELDS)
     row_fmt = struct.Struct(f"@{nf}d")
     for before in (True, False):
-        bus = LoopbackBus(ch, backlog=256, base_dir=base)
+        bus = LoopbackBus(f"ab{os.getpid()}-{int(not before)}", backlog=256, base_dir=base)
         ring = Ring.create()
         log = ProcessRunLogger(None, ring, None)  # type: ignore[arg-type]
         tap = TruthTap(lambda x, y, p, log=log: log.truth(1, 0.0, x, y, p)).tap
         io = FrameIO(bus, on_frame=log.can, taps={0x300: tap})
-        if before and hasattr(io, "_classic1"):
-            io._classic1 = None
-        drive = (BeforePoll if before else NativeDrive)(io, cfg, 0.001)
+        drive = NativeDrive(io, cfg, 0.001)
+        if before:
+            drive._rx = None
         block = np.zeros((200, nf))
-        packed = None if before else getattr(log, "cycle_packed", None)
+        packed = getattr(log, "cycle_packed", None)
         sides.append((drive, bus, ring, log, memoryview(block.data).cast("B"), before, packed))
         for _ in range(3):
             bus.recv(0.0)
-    emu.recv(0.001)  # (the command's doorbell rings it)
+    for emu in emus:
+        emu.recv(0.001)  # (the command's doorbell rings it)
     st = [DriverStatus(n, DriverState.ENABLED, DriverFault(0), 30, 24.0, 0x2910, 0, 0) for n in (1, 2, 3, 4)]
     thread = time.thread_time_ns
     t: dict[str, list[list[int]]] = {s: [[], []] for s in ("poll", "write", "record")}
@@ -204,8 +179,10 @@ def ab(cycles: int) -> None:
     row = tuple(0.37 * i for i in range(nf))
     try:
         for k in range(cycles):
-            emu.send_classic_batch(_cycle_frames(k, st))
-            emu._drain_doorbells()
+            frames = _cycle_frames(k, st)
+            for emu in emus:
+                emu.send_classic_batch(frames)
+                emu._drain_doorbells()
             for j in ((0, 1) if k % 2 == 0 else (1, 0)):
                 drive, bus, ring, log, blk, before, packed = sides[j]
                 if ring.backlog > 2000:
@@ -226,17 +203,17 @@ def ab(cycles: int) -> None:
                 for name, v in (("poll", t1 - t0), ("write", t2 - t1), ("record", t3 - t2)):
                     t[name][0 if before else 1].append(v)
         a, b = sides[0][0], sides[1][0]
-        ca, cb = a.decoder.counters, b.decoder.counters  # (each also reads the other's commands: unknown IDs)
-        assert (ca.accepted, ca.stale, ca.out_of_order, ca.skipped) == (cb.accepted, cb.stale, cb.out_of_order,
-                                                                         cb.skipped) and ca.accepted >= 4 * cycles
-        assert [(w.angle_rad, w.velocity_rad_s, w.counter) for w in a.wheels] == [
-            (w.angle_rad, w.velocity_rad_s, w.counter) for w in b.wheels]
-        assert abs(sides[0][2].q[3] - sides[1][2].q[3]) <= 1  # as many log records (but the other's last command)
+        ca, cb = a.decoder.counters, b.decoder.counters
+        assert ca == cb and ca.accepted >= 4 * cycles, (ca, cb)
+        assert [(w.angle_rad, w.velocity_rad_s, w.counter, w.samples, w.health) for w in a.wheels] == [
+            (w.angle_rad, w.velocity_rad_s, w.counter, w.samples, w.health) for w in b.wheels]
+        assert sides[0][2].q[3] == sides[1][2].q[3]  # as many log records
     finally:
         for side in sides:
             side[1].shutdown()
             side[2].close()
-        emu.shutdown()
+        for emu in emus:
+            emu.shutdown()
         shutil.rmtree(base, ignore_errors=True)
     warm = cycles // 10
     print(f"this checkout against the way before, interleaved in one process, {cycles} cycles, median thread CPU, us "

@@ -13,8 +13,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "compile",
         help="compile every kernel now (after an install or an upgrade), so no later command waits for one",
         description="Compile the compiled kernels (the sweeps' and sim's engines, exact and fast, the 1 kHz loop's "
-        "compiled control steps, the plant emulator's RK4) into numba's on-disk caches, several at a time. A cold "
-        "kernel costs 10-60 s of one core; a cached one only loads. Without numba there is nothing to compile.",
+        "compiled control steps, the plant emulator's RK4, the native drive's feedback step) into numba's on-disk "
+        "caches, several at a time. A cold kernel costs 10-60 s of one core; a cached one only loads. Without numba "
+        "there is nothing to compile.",
     )
     p.add_argument("-j", "--jobs", type=int, default=len(os.sched_getaffinity(0)),
                    help="kernels compiled at once, each in its own process (default: the usable cores)")

@@ -19,10 +19,14 @@ The native protocol is at the wheel: gear ratio 1; ids are the DBC's nodes 1..4 
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any, ClassVar, Sequence
 
+import numpy as np
+
 from mwov_hil.drives.base import DriveConfigError, DriveError, DriveSystem, WheelHealth
+from mwov_hil.drives import native_rx
 from mwov_hil.drives.config import DriveConfig, DriveOption, WheelMap, parse_bool, positive
 from mwov_hil.drives.streams import Stream
 from mwov_hil.model.sensing import Sensing
@@ -47,9 +51,12 @@ from mwov_hil.protocol import (
     torque_command_encoder,
 )
 from mwov_hil.protocol.busload import ScheduledMessage, steady_schedule
+from mwov_hil.protocol.codec import _field as field_of, frame_builders
 from mwov_hil.protocol.dbc import DBC_PATH
 
 _FB_CMD_TIMEOUT, _FB_FAULT = int(FeedbackStatus.CMD_TIMEOUT), int(FeedbackStatus.FAULT)
+
+_STATUS_FLAGS: tuple[FeedbackStatus, ...] = tuple(FeedbackStatus(i) for i in range(16))
 
 ALL_NODES = 0xF
 ENABLE_RETRY_S = 0.25
@@ -89,6 +96,10 @@ class NativeDrive(DriveSystem):
         self.enabled_sent = False
         self._deactivated = False
         self._cycle = 0
+        self._rx: Any = None  # the compiled feedback step (drives/native_rx.py), None: the Python path only
+        self._rx_arrays_fresh: bool = False  # its arrays hold the newest receive state (or the same as the objects)
+        self._rx_objects_fresh: bool = True  # the Python objects (decoder, unwrappers, filters) do
+        self._rx_setup()
 
     @classmethod
     def validate(cls, config: DriveConfig) -> None:
@@ -144,6 +155,96 @@ class NativeDrive(DriveSystem):
         frames = self.io.recv_frames(timeout_s)  # (CAN ID, data) pairs: no Message built where the bus can help it
         if not frames:
             return 0
+        if self._rx is None:
+            return self._poll_python(frames, cycle, True)
+        if not self._rx_arrays_fresh:
+            self._rx_to_arrays()
+        n = len(frames)
+        try:
+            if n == 4:  # (a cycle's four feedback frames: one call)
+                (a, da), (b, db), (c, dc), (d, dd) = frames
+                r = self._rx(4, a, b, c, d, da, db, dc, dd, self._rx_si, self._rx_sf, cycle, self._rx_table)
+                if r & 15 == 15:
+                    self._rx_objects_fresh = False
+                    self._rx_taken(r >> 4 & 15, cycle, 4)
+                    return 4
+            else:
+                r = 0
+        except (TypeError, OverflowError):  # an ID or data of other types than the kernel's: the Python path
+            return self._poll_python(frames, cycle, True)
+        return self._poll_fused(frames, cycle, r if n == 4 else -1)
+
+    def _poll_fused(self, frames: list[tuple[int, bytes]], cycle: int, first: int) -> int:
+        """The compiled feedback step (drives/native_rx.py) on the cycle's frames, four at a time; the frames it
+        leaves (other IDs; from the first feedback frame it is not sure of on, everything) go to the Python path.
+        `first`: the kernel's answer for the first four frames, if asked already (else -1)."""
+        si, sf, rx, table = self._rx_si, self._rx_sf, self._rx, self._rx_table
+        n = len(frames)
+        left: list[tuple[int, bytes]] = []
+        touched = False  # a feedback frame is left: the Python path needs the state in its objects
+        got = 0
+        for at in range(0, n, 4):
+            chunk = frames[at:at + 4]
+            m = len(chunk)
+            if touched:
+                left += chunk
+                continue
+            if at == 0 and first >= 0:
+                r = first
+            else:
+                (a, da), (b, db), (c, dc), (d, dd) = chunk + [(0, b"")] * (4 - m)
+                try:
+                    r = rx(m, a, b, c, d, da, db, dc, dd, si, sf, cycle, table)
+                except (TypeError, OverflowError):  # (an ID or data of other types: the Python path)
+                    left += chunk
+                    touched = True
+                    continue
+            taken = r & 15
+            if taken:
+                t = bin(taken).count("1")
+                got += t
+                self._rx_objects_fresh = False
+                self._rx_taken(r >> 4 & 15, cycle, t)
+            if taken != (1 << m) - 1:
+                left += [f for j, f in enumerate(chunk) if not taken >> j & 1]
+            touched = touched or bool(r & 256)
+        return got + (self._poll_python(left, cycle, touched) if left else 0)
+
+    def _rx_taken(self, nodes: int, cycle: int, t: int) -> None:
+        """The fused step took `t` frames of the nodes in the bit set `nodes`: their samples into the wheels, as
+        accept_sample, update and _judge do on the Python path."""
+        c = self.decoder.counters
+        c.received += t
+        c.accepted += t
+        sfv, siv, wheels, wheel_of, flags = self._rx_sfv, self._rx_siv, self.wheels, self._rx_wheel_of, _STATUS_FLAGS
+        now = self.clock()
+        nan = math.nan
+        k = 0
+        while nodes:
+            if nodes & 1:
+                i = wheel_of[k]
+                w = wheels[i]
+                f = 8 * k
+                w.angle_rad, w.velocity_rad_s = sfv[f + 2], sfv[f + 3]
+                w.torque_nm = w.temperature_c = nan
+                b = 16 * k
+                w.counter = siv[b + 8]
+                w.last_cycle = cycle
+                w.stamp_s = now
+                w.fresh = True
+                w.samples += 1
+                self.fb_status[i] = flags[siv[b + 7]]
+                self._judge(i)
+            nodes >>= 1
+            k += 1
+
+    def _poll_python(self, frames: list[tuple[int, bytes]], cycle: int, feedback: bool) -> int:
+        """The reference path (and the only one without numba): FrameDecoder, AngleUnwrapper, Plausibility.
+        `feedback`: the frames may hold feedback frames (their state must be in the Python objects)."""
+        if feedback and self._rx is not None:
+            if not self._rx_objects_fresh:
+                self._rx_to_python()
+            self._rx_arrays_fresh = False
         n = 0
         sign, wheel_of = self.wheel_map.sign, self._wheel_of_node
         for m in self.decoder.decode_pairs(frames):  # the cycle's frames in one call (FrameDecoder.decode's checks)
@@ -167,6 +268,96 @@ class NativeDrive(DriveSystem):
                 self.heartbeat_cycle[i] = cycle
                 self._judge(i)
         return n
+
+    # -- the fused step's state: the Python objects' (E2EChecker, AngleUnwrapper, Plausibility), in arrays --------
+    def _rx_setup(self) -> None:
+        """The compiled feedback step, where numba is and the DBC's WheelFeedback is what it is written for."""
+        self._rx = None
+        self._rx_arrays_fresh = False
+        self._rx_objects_fresh = True
+        self._rx_si: np.ndarray = np.empty(0, dtype=np.int64)
+        self._rx_sf: np.ndarray = np.empty(0)
+        self._rx_siv: memoryview = self._rx_si.data
+        self._rx_sfv: memoryview = self._rx_sf.data
+        self._rx_wheel_of: list[int] = []
+        self._rx_table: np.ndarray = native_rx.TABLE
+        if not native_rx.HAVE_COMPILED:
+            return
+        table = frame_builders()
+        si = np.full(native_rx.N_I, -1, dtype=np.int64)
+        sf = np.zeros(native_rx.N_F)
+        for k in range(4):
+            fl = table[WHEEL_FEEDBACK_IDS[k]][0]
+            sa, ma, ga = field_of(fl, "Angle")
+            sw, mw, gw = field_of(fl, "Velocity")
+            ss, ms, _ = field_of(fl, "Status")
+            un = self.unwrap[self._wheel_of_node[k + 1]]
+            if (WHEEL_FEEDBACK_IDS[k] != native_rx.FEEDBACK_BASE + k or fl.signal("Angle").scale != un.lsb_rad
+                    or un._span != ma + 1 or sa != 0 or fl.dlc > 8):
+                return  # another layout than the kernel's: the Python path only
+            b = 16 * k
+            si[b + native_rx.I_DLC], si[b + native_rx.I_CSHIFT] = fl.dlc, fl.counter_shift
+            si[b + native_rx.I_SA], si[b + native_rx.I_MA], si[b + native_rx.I_GA] = sa, ma, ga
+            si[b + native_rx.I_SW], si[b + native_rx.I_MW] = sw, mw
+            si[native_rx.I_GW + k], si[native_rx.I_SS + k], si[native_rx.I_MS + k] = gw, ss, ms
+            si[native_rx.I_SPAN + k] = un._span
+            f = 8 * k
+            sf[f + native_rx.F_KA], sf[f + native_rx.F_KW] = fl.signal("Angle").scale, fl.signal("Velocity").scale
+            sf[f + native_rx.F_LSB] = un.lsb_rad
+        self._rx_si, self._rx_sf = si, sf
+        self._rx_siv, self._rx_sfv = si.data, sf.data  # (memoryviews: indexing gives Python ints and floats)
+        self._rx_wheel_of = [self._wheel_of_node[k + 1] for k in range(4)]
+        self._rx_table = native_rx.TABLE
+        self._rx = native_rx.compiled_step()
+
+    def _rx_to_arrays(self) -> None:
+        """The Python objects' state into the fused step's arrays."""
+        si, sf, e2e = self._rx_si, self._rx_sf, self.decoder.e2e
+        last, rej = e2e._last, e2e._rejected
+        sign = self.wheel_map.sign
+        for k in range(4):
+            cid, i, b, f = WHEEL_FEEDBACK_IDS[k], self._rx_wheel_of[k], 16 * k, 8 * k
+            un, p = self.unwrap[i], self.plausible[i]
+            si[b + native_rx.I_LAST] = last.get(cid, -1)
+            si[b + native_rx.I_REJ] = rej.get(cid, -1)
+            si[b + native_rx.I_ULAST] = -1 if un._last is None else un._last
+            si[b + native_rx.I_UTOTAL] = un._total
+            # (a filter with no sample, or judging by measurement windows, is the Python path's)
+            si[b + native_rx.I_PHAS] = int(p._cycle is not None and p._earliest_s is None)
+            si[b + native_rx.I_PCYCLE] = p._cycle or 0
+            si[b + native_rx.I_PRUN] = p._run
+            sf[f + native_rx.F_PANGLE], sf[f + native_rx.F_PVEL] = p._angle, p._velocity
+            sf[f + native_rx.F_SIGN] = sign[i]
+            sf[native_rx.F_DT + 4 * k], sf[native_rx.F_MAXS + 4 * k] = p.dt, p.max_speed_rad_s
+            sf[native_rx.F_MAXA + 4 * k] = p.max_accel_rad_s2
+        self._rx_arrays_fresh = self._rx_objects_fresh = True
+
+    def _rx_to_python(self) -> None:
+        """The fused step's arrays back into the Python objects (before the Python path touches them)."""
+        siv, sfv, e2e = self._rx_siv, self._rx_sfv, self.decoder.e2e
+        last, rej = e2e._last, e2e._rejected
+        for k in range(4):
+            cid, i, b, f = WHEEL_FEEDBACK_IDS[k], self._rx_wheel_of[k], 16 * k, 8 * k
+            un, p = self.unwrap[i], self.plausible[i]
+            if siv[b + native_rx.I_LAST] >= 0:
+                last[cid] = siv[b + native_rx.I_LAST]
+            if siv[b + native_rx.I_REJ] >= 0:
+                rej[cid] = siv[b + native_rx.I_REJ]
+            else:
+                rej.pop(cid, None)
+            if siv[b + native_rx.I_ULAST] >= 0:
+                un._last, un._total = siv[b + native_rx.I_ULAST], siv[b + native_rx.I_UTOTAL]
+            if siv[b + native_rx.I_PHAS]:
+                p._cycle, p._run = siv[b + native_rx.I_PCYCLE], siv[b + native_rx.I_PRUN]
+                p._angle, p._velocity = sfv[f + native_rx.F_PANGLE], sfv[f + native_rx.F_PVEL]
+        self._rx_objects_fresh = True
+
+    def rx_state_to_python(self) -> None:
+        """Bring the decoder's, unwrappers' and filters' objects up to date (the fused step keeps their state in
+        arrays while it runs): for whoever reads or changes them other than through `poll`."""
+        if self._rx is not None and not self._rx_objects_fresh:
+            self._rx_to_python()
+        self._rx_arrays_fresh = False
 
     # -- health ----------------------------------------------------------------------------------
     def _judge(self, i: int) -> None:
@@ -245,6 +436,7 @@ class NativeDrive(DriveSystem):
         while time.monotonic() < end:
             self.poll(0.005, 0)
         self.rejected_at_startup = self.decoder.counters.rejected
+        self.rx_state_to_python()
         self.decoder.e2e.reset()  # the next frame of each ID starts a sequence
 
     def activate(self, timeout_s: float) -> None:

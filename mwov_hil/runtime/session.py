@@ -139,6 +139,14 @@ class Session:
                     c.on_event("info", "compiling the plant emulator's kernel once (10-60 s; cached, later runs "
                                        "start at once)")
                 plant_compiled.make_plant(sc.plant, sc.start_pose)
+        if c.drives.kind == "native":
+            # the native drive's compiled feedback step (drives/native_rx.py), into numba's cache now, said once
+            from mwov_hil.drives import native_rx
+
+            if not native_rx.warm() and c.on_event is not None:
+                c.on_event("info", "compiling the native drive's feedback step once (1-3 s; cached, later runs "
+                                   "start at once)")
+            native_rx.compiled_step()
         if get_drive_class(c.drives.kind).uses_bus:  # (the fake drive is in-process, with no bus)
             specs = list(c.buses) if c.buses else [c.bus]
             if c.embedded:  # a private loopback channel per bus: no hub process, no port (bus/embedded.py)

@@ -1,12 +1,12 @@
 """Every numba kernel compiled into the on-disk caches at once (`mwov-hil compile`), so no later command pays it.
 
 numba compiles a kernel on its first call and caches it on disk: the sweeps' and `sim`'s engines and the 1 kHz
-loop's controller cycles in the kernel cache (control/batch/jit.py `cache_dir`), the plant emulator's RK4 and
-the kernels' helpers in `__pycache__` beside their sources. A cold kernel costs 10-60 s of one core, ~35 of them
-after an install or an edit. `precompile(jobs=N)` compiles them all, N at a time in child processes (each
-kernel once: numba does not share a compile between processes that start it together), and says what each
-took; a kernel already cached only loads (a fraction of a second). The test suite calls it once before its
-xdist workers start, so the workers load every kernel instead of both compiling each.
+loop's controller cycles in the kernel cache (control/batch/jit.py `cache_dir`), the plant emulator's RK4, the
+native drive's feedback step and the kernels' helpers in `__pycache__` beside their sources. A cold kernel costs
+10-60 s of one core, ~35 of them after an install or an edit. `precompile(jobs=N)` compiles them all, N at a
+time in child processes (each kernel once: numba does not share a compile between processes that start it
+together), and says what each took; a kernel already cached only loads (a fraction of a second). The test suite
+calls it once before its xdist workers start, so the workers load every kernel instead of both compiling each.
 
 A kernel is compiled by one real call through the code path that uses it (a 50-step batch run, a
 controller's compiled inner, the compiled plant's step), so its compiled signature is the one that path asks for.
@@ -22,7 +22,7 @@ from typing import Callable, Sequence
 
 #: a task: (family, controller name or "") — family "engine" (`sim`/sweeps, --math exact), "engine-fast"
 #: (--math fast), "stack" (the HIL loop's whole compiled control step), "cycle" (its compiled inner controller
-#: alone: MWOV_HIL_CONTROL=inner), "plant" (the emulator's RK4)
+#: alone: MWOV_HIL_CONTROL=inner), "plant" (the emulator's RK4), "native-rx" (the native drive's feedback step)
 Task = tuple[str, str]
 
 
@@ -42,6 +42,7 @@ def tasks() -> list[Task]:
         if available(name):
             out += [("stack", name), ("cycle", name)]
     out.append(("plant", ""))
+    out.append(("native-rx", ""))
     return out
 
 
@@ -64,6 +65,10 @@ def compile_one(task: Task) -> None:
         from mwov_hil.model.plant_compiled import make_plant
 
         make_plant(sc.plant, sc.start_pose).step([0.0] * 4, sc.dt)
+    elif family == "native-rx":
+        from mwov_hil.drives.native_rx import compiled_step
+
+        compiled_step()
     else:
         raise ValueError(f"unknown kernel family {family!r}")
 
