@@ -55,6 +55,8 @@ from mwov_hil.protocol.codec import _field as field_of, frame_builders
 from mwov_hil.protocol.dbc import DBC_PATH
 
 _FB_CMD_TIMEOUT, _FB_FAULT = int(FeedbackStatus.CMD_TIMEOUT), int(FeedbackStatus.FAULT)
+_FB_BAD = _FB_CMD_TIMEOUT | _FB_FAULT
+_OK = WheelHealth.OK
 
 _STATUS_FLAGS: tuple[FeedbackStatus, ...] = tuple(FeedbackStatus(i) for i in range(16))
 
@@ -216,27 +218,31 @@ class NativeDrive(DriveSystem):
         c = self.decoder.counters
         c.received += t
         c.accepted += t
-        sfv, siv, wheels, wheel_of, flags = self._rx_sfv, self._rx_siv, self.wheels, self._rx_wheel_of, _STATUS_FLAGS
+        sfv, siv, flags, fb, status, ok = self._rx_sfv, self._rx_siv, _STATUS_FLAGS, self.fb_status, self.status, \
+            self._st_ok
         now = self.clock()
         nan = math.nan
-        k = 0
-        while nodes:
-            if nodes & 1:
-                i = wheel_of[k]
-                w = wheels[i]
-                f = 8 * k
-                w.angle_rad, w.velocity_rad_s = sfv[f + 2], sfv[f + 3]
-                w.torque_nm = w.temperature_c = nan
-                b = 16 * k
-                w.counter = siv[b + 8]
-                w.last_cycle = cycle
-                w.stamp_s = now
-                w.fresh = True
-                w.samples += 1
-                self.fb_status[i] = flags[siv[b + 7]]
+        for k, i, w in self._rx_wheels:
+            if not nodes >> k & 1:
+                continue
+            f = 8 * k
+            w.angle_rad, w.velocity_rad_s = sfv[f + 2], sfv[f + 3]
+            w.torque_nm = w.temperature_c = nan
+            b = 16 * k
+            w.counter = siv[b + 8]
+            w.last_cycle = cycle
+            w.stamp_s = now
+            w.fresh = True
+            w.samples += 1
+            code = siv[b + 7]
+            fb[i] = flags[code]
+            st = status[i]
+            if not code & _FB_BAD and st is not None and st is ok[i][0]:
+                # _judge's answer for an enabled driver whose feedback reports no fault (its last branch
+                # taken, checked for the heartbeat object once, where it came)
+                w.health, w.detail, w.code = _OK, "", code | ok[i][1]
+            else:
                 self._judge(i)
-            nodes >>= 1
-            k += 1
 
     def _poll_python(self, frames: list[tuple[int, bytes]], cycle: int, feedback: bool) -> int:
         """The reference path (and the only one without numba): FrameDecoder, AngleUnwrapper, Plausibility.
@@ -263,6 +269,8 @@ class NativeDrive(DriveSystem):
             elif isinstance(m, DriverStatus):
                 i = wheel_of[m.node]
                 self.status[i] = m
+                # (for the fused step's _judge: this heartbeat says enabled, and the fault bits of its code)
+                self._st_ok[i] = (m if int(m.state) == DriverState.ENABLED else None, int(m.faults) << 8)
                 self.heartbeats[i] += 1
                 self.heartbeat_at[i] = self.clock()
                 self.heartbeat_cycle[i] = cycle
@@ -280,6 +288,8 @@ class NativeDrive(DriveSystem):
         self._rx_siv: memoryview = self._rx_si.data
         self._rx_sfv: memoryview = self._rx_sf.data
         self._rx_wheel_of: list[int] = []
+        self._rx_wheels: tuple[tuple[int, int, Any], ...] = ()
+        self._st_ok: list[tuple[DriverStatus | None, int]] = [(None, 0)] * 4
         self._rx_table: np.ndarray = native_rx.TABLE
         if not native_rx.HAVE_COMPILED:
             return
@@ -307,6 +317,7 @@ class NativeDrive(DriveSystem):
         self._rx_si, self._rx_sf = si, sf
         self._rx_siv, self._rx_sfv = si.data, sf.data  # (memoryviews: indexing gives Python ints and floats)
         self._rx_wheel_of = [self._wheel_of_node[k + 1] for k in range(4)]
+        self._rx_wheels = tuple((k, self._rx_wheel_of[k], self.wheels[self._rx_wheel_of[k]]) for k in range(4))
         self._rx_table = native_rx.TABLE
         self._rx = native_rx.compiled_step()
 

@@ -156,8 +156,8 @@ def _dispatcher() -> Any:
         import numba
 
         g = globals()
-        g["_take"] = numba.njit(cache=True, nogil=True)(_take)  # (feedback4 calls the compiled one)
-        _READY.append(numba.njit(cache=True, nogil=True)(feedback4))
+        g["_take"] = numba.njit(cache=True)(_take)  # (feedback4 calls the compiled one)
+        _READY.append(numba.njit(cache=True)(feedback4))
     return _READY[0]
 
 
