@@ -4,10 +4,16 @@
   command, a feedback record, truth at 100 Hz, the poses derived from the cycle): RunLogger's handlers, the
   RunFile encoders and chunk writes, the bus-load meter, a chunk flush every 50 cycles, run synchronously
   in this thread (thread CPU time; no thread hand-off, no ring).
+- writer process: the whole log writer process (`python -m mwov_hil.log.process_writer`, every thread) at 1 kHz
+  in real time: this process paces a 1 kHz loop and puts the same mix into the shared-memory ring
+  (ProcessRunLogger, as the controller does); the figure is the writer process's CPU (utime + stime from /proc)
+  over the run divided by its cycles, i.e. cores x 1000. This is the "log writer" column of bench_bus.py
+  without the controller and the emulator.
 - emulator: one real-time period of the plant emulator in process on a loopback bus: the drain of the
   host's torque command, the watchdog tick, the plant step and the four feedback frames sent (thread CPU).
 
-Run: python bench/bench_aux_hot.py [--cycles 5000] [--rounds 3] [--baseline-python OTHER/.venv/bin/python]
+Run: python bench/bench_aux_hot.py [--cycles 5000] [--rounds 3] [--seconds 10]
+         [--baseline-python OTHER/.venv/bin/python]
      (with --baseline-python: O N alternating, each side in its own process from its own checkout's directory,
      so that it runs its own code; one table of medians per round)
 """
@@ -75,6 +81,51 @@ def writer_us(cycles: int) -> float:
     return statistics.median(out)
 
 
+def _proc_cpu_s(pid: int) -> float:
+    import os
+
+    v = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(v[11]) + int(v[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def writer_process_us(seconds: float) -> float:
+    """The log writer process's CPU per cycle (us, all its threads) while a 1 kHz loop here feeds its ring."""
+    from mwov_hil.log.process_logger import open_process_run_log
+    from mwov_hil.log.synthetic import cycle_values
+
+    pack = struct.Struct("<4h").pack
+    with tempfile.TemporaryDirectory(prefix="aux-proc-") as d:
+        log = open_process_run_log(Path(d), "bench", "nnasmc-robust", mode="hil", config={}, attachments={})
+        try:
+            n = int(seconds * 1000)
+            vals = [cycle_values(k) for k in range(1000)]
+            time.sleep(0.3)
+            c0 = _proc_cpu_s(log.proc.pid)
+            t0 = time.perf_counter()
+            for k in range(n):
+                d_s = t0 + k * 1e-3 - time.perf_counter()
+                if d_s > 0:
+                    time.sleep(d_s)
+                now = time.time_ns()
+                v = vals[k % 1000]
+                log.can(now, 0x100, pack(1, 2, 3, 4), True, None, 0, 8, "run-x")
+                for i in range(4):
+                    log.can(now, 0x201 + i, pack(k & 0x7FFF, i, 0, 0), False, now, 0, 8, "run-x")
+                log.cycle(now, v)
+                log.wheel_command(now, v[28:32], k)
+                log.wheel_feedback(now, v[8:12], v[12:16], (k, k, k, k), (1, 1, 1, 1), (0, 0, 0, 0))
+                if k % 10 == 0:
+                    log.truth(now, v[1], v[2], v[3], v[4])
+            time.sleep(0.1)  # (its last drain of the run)
+            used = _proc_cpu_s(log.proc.pid) - c0
+            wall = time.perf_counter() - t0
+        finally:
+            s = log.close()
+        if s.dropped or s.error:
+            raise SystemExit(f"writer process: {s.dropped} dropped, error {s.error}")
+        return used / wall * 1e6 / 1000
+
+
 def emulator_us(cycles: int) -> float:
     """Mean thread CPU of one emulator period after a warm-up fifth (us)."""
     import can
@@ -131,31 +182,41 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=5000)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=10.0, help="the writer process's real-time run (0: none)")
     ap.add_argument("--baseline-python", default=None, metavar="PY")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.json:
-        print(json.dumps({"writer": writer_us(a.cycles), "emulator": emulator_us(a.cycles)}))
+        out = {"writer": writer_us(a.cycles), "emulator": emulator_us(a.cycles)}
+        if a.seconds > 0:
+            out["writer process"] = writer_process_us(a.seconds)
+        print(json.dumps(out))
         return
     here = Path(__file__).absolute()
     sides = [("new", sys.executable, here.parents[1])]
     if a.baseline_python:
         sides.insert(0, ("old", a.baseline_python, Path(a.baseline_python).absolute().parents[2]))
     rows: dict[str, list[dict[str, float]]] = {n: [] for n, _, _ in sides}
+    with open("/proc/loadavg") as f:
+        load0 = f.read().split()[0]
     for _ in range(a.rounds):
         for name, py, cwd in sides:
-            out = subprocess.run([py, str(here), "--cycles", str(a.cycles), "--json"], cwd=str(cwd), check=True,
+            out = subprocess.run([py, str(here), "--cycles", str(a.cycles), "--seconds", str(a.seconds), "--json"],
+                                 cwd=str(cwd), check=True,
                                  capture_output=True, text=True).stdout
             rows[name].append(json.loads(out.strip().splitlines()[-1]))
     with open("/proc/loadavg") as f:
         load = f.read().split()[0]
-    print(f"hot CPU per 1 kHz cycle, us (thread CPU; {a.cycles} cycles, {a.rounds} rounds"
-          f"{', O N alternating' if a.baseline_python else ''}; load {load} at the end)")
-    print(f"{'':10s}" + "".join(f"{f'{n} r{r + 1}':>10s}" for n in rows for r in range(a.rounds))
+    print(f"CPU per 1 kHz cycle, us (writer, emulator: hot, thread CPU, {a.cycles} cycles; writer process: "
+          f"{a.seconds:g} s in real time, process CPU; {a.rounds} rounds"
+          f"{', O N alternating' if a.baseline_python else ''}; load {load0} at the start, {load} at the end)")
+    print(f"{'':16s}" + "".join(f"{f'{n} r{r + 1}':>10s}" for n in rows for r in range(a.rounds))
           + "".join(f"{f'{n} med':>10s}" for n in rows) + ("   new/old" if a.baseline_python else ""))
-    for key in ("writer", "emulator"):
+    for key in ("writer", "writer process", "emulator"):
+        if key == "writer process" and a.seconds <= 0:
+            continue
         med = {n: statistics.median(x[key] for x in v) for n, v in rows.items()}
-        line = f"{key:10s}" + "".join(f"{x[key]:10.1f}" for v in rows.values() for x in v)
+        line = f"{key:16s}" + "".join(f"{x[key]:10.1f}" for v in rows.values() for x in v)
         line += "".join(f"{m:10.1f}" for m in med.values())
         if a.baseline_python:
             line += f"{med['new'] / med['old']:10.2f}"

@@ -1,4 +1,9 @@
-"""`python -m mwov_hil.log.process_writer RING`: drain the ring into a RunLogger (see process_logger)."""
+"""`python -m mwov_hil.log.process_writer --fd FD`: drain the ring into a RunLogger (see process_logger).
+
+One thread: the drain writes each record as it unpacks it (an inline RunLogger), and closes the chunk at the
+first drain after the flush interval. A SIGKILL of this process loses what the ring holds (at most one drain
+interval, DRAIN_S) and the open chunk (the flush interval plus one drain interval): under docs/logging.md's
+~100 ms."""
 
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ from mwov_hil.log.process_logger import (
     T_TRUTH,
 )
 from mwov_hil.log.ring import MORE, Ring
+from mwov_hil.log.writer import RunLogger
 
 
 def _reply(obj: dict) -> None:
@@ -40,47 +46,65 @@ def _reply(obj: dict) -> None:
 _BUS_NAMES: dict[tuple[bytes, int], str] = {}
 
 
-def drain(ring: Ring, log, limit: int = 20_000) -> int:
+def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
+    """Write up to `limit` records of the ring into the inline `log`, each as it is unpacked (no queue, no second
+    thread: RunLogger.handlers); what a record's write raises goes to the logger's policy (record_failed)."""
     mm = ring.mm
     recs = ring.take(limit)
+    if log.failed:  # a write failed: what arrives is counted, never written
+        log.discard(len(recs))
+        ring.release()
+        return len(recs)
+    h_can, h_cycle, h_cmd, h_fb, h_truth, h_event = log.handlers()
     names = _BUS_NAMES
-    for rtype, off in recs:
-        if rtype == T_CAN:
-            t, cid, tx, n, bt, data, flags, dlc, nb, name = F_CAN.unpack_from(mm, off)
-            bus = names.get((name, nb))
-            if bus is None:
-                bus = name[:nb].decode("utf-8", "replace")
-                if len(names) < 64:
-                    names[(name, nb)] = bus
-            log.can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, flags, dlc, bus)
-        elif rtype == T_CYCLE:
-            v = F_CYCLE.unpack_from(mm, off)
-            log.cycle(v[0], v[1:])
-        elif rtype == T_CMD:
-            v = F_CMD.unpack_from(mm, off)
-            log.wheel_command(v[0], v[1:5], v[5])
-        elif rtype == T_FB:
-            v = F_FB.unpack_from(mm, off)
-            log.wheel_feedback(v[0], v[1:5], v[5:9], v[9:13], v[13:17], v[17:21])
-        elif rtype == T_TRUTH:
-            t, ts, x, y, phi = F_TRUTH.unpack_from(mm, off)
-            log.truth(t, ts, x, y, phi)
-        elif rtype & ~MORE == T_EVENT:
-            whole = ring.assemble(rtype, off)
-            if whole is None:  # the first slots of a long event: the rest follows
-                continue
-            try:
-                e = json.loads(whole[1])
-                log.event(int(e["t"]), e["l"], e["m"], **e.get("f", {}))
-            except (ValueError, KeyError, TypeError) as exc:  # say so in the log, never lose it silently
-                log.event(time.time_ns(), "error", f"log writer: an event record could not be decoded ({exc})",
-                          raw=whole[1][:2000].decode("utf-8", "replace"))
+    for i, (rtype, off) in enumerate(recs):
+        try:
+            if rtype == T_CAN:
+                t, cid, tx, n, bt, data, flags, dlc, nb, name = F_CAN.unpack_from(mm, off)
+                bus = names.get((name, nb))
+                if bus is None:
+                    bus = name[:nb].decode("utf-8", "replace")
+                    if len(names) < 64:
+                        names[(name, nb)] = bus
+                h_can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, flags, dlc, bus)
+            elif rtype == T_CYCLE:
+                v = F_CYCLE.unpack_from(mm, off)
+                h_cycle(v[0], v[1:])
+            elif rtype == T_CMD:
+                v = F_CMD.unpack_from(mm, off)
+                h_cmd(v[0], v[1:5], v[5])
+            elif rtype == T_FB:
+                v = F_FB.unpack_from(mm, off)
+                h_fb(v[0], v[1:5], v[5:9], v[9:13], v[13:17], v[17:21])
+            elif rtype == T_TRUTH:
+                t, ts, x, y, phi = F_TRUTH.unpack_from(mm, off)
+                h_truth(t, ts, x, y, phi)
+            elif rtype & ~MORE == T_EVENT:
+                whole = ring.assemble(rtype, off)
+                if whole is None:  # the first slots of a long event: the rest follows
+                    continue
+                try:
+                    e = json.loads(whole[1])
+                    t, level, text, fields = int(e["t"]), e["l"], e["m"], e.get("f", {})
+                    if not isinstance(fields, dict):
+                        raise TypeError(f"fields are a {type(fields).__name__}")
+                except (ValueError, KeyError, TypeError) as exc:  # say so in the log, never lose it silently
+                    t, level = time.time_ns(), "error"
+                    text, fields = f"log writer: an event record could not be decoded ({exc})", \
+                        {"raw": whole[1][:2000].decode("utf-8", "replace")}
+                h_event(t, level, text, fields)
+        except Exception as exc:
+            log.record_failed(exc, rtype)
+            if log.failed:  # (an OSError): the rest of this drain is counted, never written
+                log.discard(len(recs) - i - 1)
+                break
     ring.release()
     return len(recs)
 
 
 #: how often the ring is drained: ~200 records at 1 kHz per wake-up (the ring holds ~3 s); a SIGKILL of this
-#: process loses at most this plus the open chunk (the flush interval, 50 ms): docs/logging.md's ~100 ms
+#: process loses at most this plus the open chunk (closed at the first drain after the 50 ms flush interval,
+#: so at most 70 ms old): 90 ms, docs/logging.md's ~100 ms
 DRAIN_S = 0.02
 
 
@@ -110,7 +134,7 @@ def main() -> int:
         log = open_run_log(Path(req["log_dir"]), req["scenario"], req["controller"], mode=req["mode"],
                            config=req["config"], has_nn=req.get("has_nn"), live=live, split=split,
                            attachments={k: base64.b64decode(v) for k, v in req["attachments"].items()},
-                           foxglove=fox, ros2=bool(req.get("ros2")), idle_s=DRAIN_S * 5)
+                           foxglove=fox, ros2=bool(req.get("ros2")), inline=True)
     except (LogError, OSError, ValueError) as e:
         if fox is not None:
             fox.close()
@@ -122,9 +146,8 @@ def main() -> int:
     # The ring is the one buffer that may overflow, and it counts its drops where the control loop sees
     # them: records move on only as fast as the file writer's queue has room, so that queue never drops.
     while True:
-        n = drain(ring, log, min(20_000, log.room()))
-        if n:
-            log.wake()
+        n = drain(ring, log)
+        log.pump()  # the chunk closes at the first drain after the flush interval
         if select.select([sys.stdin], [], [], 0)[0]:
             line = sys.stdin.readline()
             if not line:  # the controller closed the pipe without saying close: it died
@@ -136,15 +159,12 @@ def main() -> int:
         if os.getppid() != parent:  # the controller was killed: finish what it handed us
             break
         if n < 1000:
-            # Wake every DRAIN_S: ~200 records per wake-up at 1 kHz amortise the per-wake cost, and the writer
-            # thread wakes once per drain (wake()) or at its flush, not every 5 ms
+            # Wake every DRAIN_S: ~200 records per wake-up at 1 kHz amortise the per-wake cost
             time.sleep(DRAIN_S)
-    while ring.backlog:  # finish what was handed over; wait for the writer thread rather than drop
-        if drain(ring, log, min(20_000, log.room())):
-            log.wake()
-        else:
+    while ring.backlog:  # finish what was handed over
+        if not drain(ring, log):
             time.sleep(0.001)
-    log.wake()
+        log.pump()
     ring_dropped = max(ring_dropped, ring.dropped)
     if ring_dropped:
         log.event(time.time_ns(), "warning", f"log ring full: {ring_dropped} record(s) dropped by the control loop")

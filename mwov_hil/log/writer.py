@@ -25,7 +25,7 @@ import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
 
 from mwov_hil import __version__
 from mwov_hil.log import channels as ch
@@ -135,14 +135,14 @@ def open_run_log(log_dir: Path, scenario: str, controller: str, *, mode: str, co
                  flush_interval_s: float = DEFAULT_FLUSH_S, live: "RerunLive | None" = None,
                  start_ns: int | None = None, split: SplitPolicy | None = None,
                  foxglove: "FoxgloveLive | None" = None, ros2: bool = False,
-                 idle_s: float | None = None) -> "RunLogger":
+                 idle_s: float | None = None, inline: bool = False) -> "RunLogger":
     """Create `log_dir/<UTC>_<scenario>_<controller>.mcap` and start its writer thread.
 
     `has_nn` (does the controller have a network, i.e. is its nn_active column meaningful) defaults
     to `config["has_nn"]`, else to the controller's name. `live` streams the cycles to Rerun from the
     writer thread. `split` writes a directory of parts instead (log/parts.py). `foxglove` gets every
     message written (a live Foxglove server, foxglove_live.py). `ros2` also writes the ROS 2 channels
-    (ros2_live.py). `idle_s`: see RunLogger. Raises LogError for a bad mode or an
+    (ros2_live.py). `idle_s`, `inline`: see RunLogger. Raises LogError for a bad mode or an
     unwritable directory.
     """
     _check_idle(idle_s)  # (before the file exists)
@@ -150,7 +150,7 @@ def open_run_log(log_dir: Path, scenario: str, controller: str, *, mode: str, co
     rf = start_run_file(log_dir, scenario, controller, mode=mode, config=config, attachments=attachments,
                         has_nn=has_nn, start_ns=start, split=split, ros2=ros2)
     return RunLogger(rf, max_queue=max_queue, flush_interval_s=flush_interval_s, live=live, split=split,
-                     foxglove=foxglove, idle_s=idle_s)
+                     foxglove=foxglove, idle_s=idle_s, inline=inline)
 
 
 def _check_idle(idle_s: float | None) -> float | None:
@@ -166,12 +166,17 @@ class RunLogger:
         record by record (a control thread must not pay a wake-up call per record). A number: the producer hands
         records in batches and calls `wake()` after each; the idle thread sleeps until woken, the next flush or
         `idle_s`, whichever comes first, instead of 200 wake-ups a second (the log writer process, which drains
-        the control loop's ring every 20 ms)."""
+        the control loop's ring every 20 ms).
+    :param inline: no writer thread: the producer writes in its own thread, through `handlers` (or the logging
+        methods, then `pump`), and `close` finishes the file in the caller's thread. For a process that does
+        nothing but log (the log writer process): a second thread there only adds its hand-offs (the queue, a
+        tuple per record, a wake-up per batch, GIL switches): measured, they were about a third of that
+        process's CPU at 1 kHz (docs/performance.md)."""
 
     def __init__(self, run_file: RunFile, *, max_queue: int = DEFAULT_MAX_QUEUE,
                  flush_interval_s: float = DEFAULT_FLUSH_S, live: "RerunLive | None" = None,
                  split: SplitPolicy | None = None, foxglove: "FoxgloveLive | None" = None,
-                 idle_s: float | None = None) -> None:
+                 idle_s: float | None = None, inline: bool = False) -> None:
         if max_queue < 1:
             raise LogError(f"max_queue must be >= 1, got {max_queue}")
         self._idle_s = _check_idle(idle_s)
@@ -197,6 +202,9 @@ class RunLogger:
         self._error: str | None = None
         self._bad = 0
         self._discarded = 0  # records drained unwritten after a write error
+        self._failed = False  # a write failed: nothing more is written
+        self._reported = 0  # drops said on /events so far
+        self._next_flush = 0.0
         self.queue_peak = 0
         f = run_file
         # bound methods the control thread puts at the head of each tuple (the writer calls item[0](*item[1:]))
@@ -214,10 +222,15 @@ class RunLogger:
             live.set_name(self.path.stem)  # the recording is named after the run
         if self.split:
             self._write_index(False)
-        self._thread = threading.Thread(target=self._run, name=f"mcap-writer:{self.path.name}", daemon=True)
+        self._thread: threading.Thread | None = None
+        if inline:
+            self._next_flush = time.monotonic() + self._flush_s
+        else:
+            self._thread = threading.Thread(target=self._run, name=f"mcap-writer:{self.path.name}", daemon=True)
         # daemon so a forgotten close() cannot hang interpreter exit; atexit still finishes the file
         atexit.register(self._atexit)
-        self._thread.start()
+        if self._thread is not None:
+            self._thread.start()
 
     # ---- hot path: control thread ---------------------------------------------------------------
     def can(self, t_ns: int, can_id: int, data: bytes, tx: bool, bus_t_ns: int | None = None, flags: int = -1,
@@ -270,8 +283,8 @@ class RunLogger:
     def room(self) -> int:
         """How many more records the queue takes before it drops: a producer that can wait (the writer
         process, whose ring is the buffer the control loop sees) takes no more than this."""
-        if not self._thread.is_alive():  # the writer thread has ended (an error): never make a producer wait
-            return self._max
+        if self._thread is None or not self._thread.is_alive():  # inline, or the writer thread has ended (an
+            return self._max  # error): never make a producer wait
         return max(0, self._max - len(self._q))
 
     def set_summary(self, summary: dict) -> None:
@@ -298,6 +311,22 @@ class RunLogger:
             return LogSummary(
                 self.path, self._file.messages_written, 0, 0, error="close() called from the writer thread"
             )
+        if self._thread is None:  # inline: the last pass and the footer, here
+            failed = True
+            try:
+                self._write_queued(False)
+                self._flush_if_due(True)
+                failed = self._failed
+            except Exception as e:  # (as _run)
+                self._error = f"writer failed: {type(e).__name__}: {e}"
+            finally:
+                self._finish(failed)
+            try:
+                atexit.unregister(self._atexit)
+            except Exception:
+                pass
+            assert self._result is not None
+            return self._result
         self._thread.join(timeout_s)
         if self._thread.is_alive():
             return LogSummary(self.path, self._file.messages_written, self.dropped, 0,
@@ -426,67 +455,116 @@ class RunLogger:
 
     def _loop(self) -> bool:
         """Drain, write and flush until close(); returns True if writing failed."""
-        f, q = self._file, self._q
-        pop = q.popleft
+        q = self._q
         mono = time.monotonic
-        next_flush = mono() + self._flush_s
-        reported = 0
-        failed = False
+        self._next_flush = mono() + self._flush_s
         while True:
             stopping = self._stopping  # read before draining: everything queued before close() gets written
-            if len(q) > self.queue_peak:
-                self.queue_peak = len(q)
-            n = 0
-            while q:
-                item = pop()
-                if failed:
-                    self._discarded += 1
-                    continue
-                try:
-                    item[0](*item[1:])
-                except OSError as e:  # disk full, I/O error: stop writing, keep draining so nothing blocks
-                    failed = True
-                    self._discarded += 1
-                    self._error = f"write failed: {e.strerror or e}"
-                except Exception as e:  # a malformed record from the caller: skip it, say so once
-                    self._bad += 1
-                    if self._bad == 1:
-                        self._note(f, "error", "malformed log record skipped", error=f"{type(e).__name__}: {e}",
-                                   kind=getattr(item[0], "__name__", "?"))
-                n += 1
-                if n % _YIELD_EVERY == 0:
-                    time.sleep(0)  # let the control thread take the GIL during a long drain
-                    if mono() >= next_flush:
-                        break
-            now = mono()
-            if not failed and (now >= next_flush or stopping):
-                try:
-                    d = self._peek_drops()
-                    if d != reported:
-                        f.event(time.time_ns(), "warning", "log queue full: messages dropped",
-                                {"dropped": d - reported, "dropped_total": d})
-                        reported = d
-                    if self._live is not None:
-                        self._live_call("tick")
-                    if self._foxglove is not None and self._foxglove.error and not self._foxglove_said:
-                        self._foxglove_said = True  # a viewer problem never stops the log: say it once
-                        f.event(
-                            time.time_ns(), "warning", "foxglove live view stopped", {"error": self._foxglove.error}
-                        )
-                    f.flush()
-                except OSError as e:
-                    failed = True
-                    self._error = f"write failed: {e.strerror or e}"
-                next_flush = now + self._flush_s
+            self._write_queued(True)
+            self._flush_if_due(stopping)
             if stopping and not q:
                 break
             if not q:
                 if self._idle_s is None:
                     time.sleep(_POLL_S)
                 else:  # (a wake() between the wait and the clear is not lost: its records are queued before it)
-                    self._wake.wait(min(self._idle_s, max(next_flush - mono(), 0.0)))
+                    self._wake.wait(min(self._idle_s, max(self._next_flush - mono(), 0.0)))
                     self._wake.clear()
-        return failed
+        return self._failed
+
+    def _write_queued(self, yield_gil: bool) -> None:
+        """Write every queued record (the writer thread, or `pump`). `yield_gil`: a thread beside a control thread
+        lets it take the GIL every _YIELD_EVERY records, and stops at the flush deadline."""
+        f, q = self._file, self._q
+        pop = q.popleft
+        mono = time.monotonic
+        if len(q) > self.queue_peak:
+            self.queue_peak = len(q)
+        failed = self._failed
+        n = 0
+        while q:
+            item = pop()
+            if failed:
+                self._discarded += 1
+                continue
+            try:
+                item[0](*item[1:])
+            except Exception as e:
+                self.record_failed(e, getattr(item[0], "__name__", "?"), f)
+                failed = self._failed
+            n += 1
+            if yield_gil and n % _YIELD_EVERY == 0:
+                time.sleep(0)  # let the control thread take the GIL during a long drain
+                if mono() >= self._next_flush:
+                    break
+
+    def record_failed(self, e: Exception, kind: Any, f: RunFile | None = None) -> None:
+        """A record's write raised `e`. An OSError (disk full, I/O error) stops the writing: this record and every
+        later one are counted as discarded (`failed`); anything else is a malformed record, skipped and said once
+        on /events. The writer thread's policy, and an inline producer's (`handlers`)."""
+        f = f or self._file
+        if isinstance(e, OSError):
+            self._failed = True
+            self._discarded += 1
+            self._error = f"write failed: {e.strerror or e}"
+            return
+        self._bad += 1
+        if self._bad == 1:
+            self._note(f, "error", "malformed log record skipped", error=f"{type(e).__name__}: {e}", kind=str(kind))
+
+    def _flush_if_due(self, stopping: bool) -> None:
+        """At the flush interval (and when stopping): say new drops, tick the live view, close the chunk."""
+        now = time.monotonic()
+        if self._failed or not (now >= self._next_flush or stopping):
+            return
+        f = self._file
+        try:
+            d = self._peek_drops()
+            if d != self._reported:
+                f.event(time.time_ns(), "warning", "log queue full: messages dropped",
+                        {"dropped": d - self._reported, "dropped_total": d})
+                self._reported = d
+            if self._live is not None:
+                self._live_call("tick")
+            if self._foxglove is not None and self._foxglove.error and not self._foxglove_said:
+                self._foxglove_said = True  # a viewer problem never stops the log: say it once
+                f.event(time.time_ns(), "warning", "foxglove live view stopped", {"error": self._foxglove.error})
+            f.flush()
+        except OSError as e:
+            self._failed = True
+            self._error = f"write failed: {e.strerror or e}"
+        self._next_flush = now + self._flush_s
+
+    # ---- inline (no writer thread): the log writer process ----------------------------------------
+    @property
+    def failed(self) -> bool:
+        """A write failed: nothing more is written (records handed over count as discarded: `discard`)."""
+        return self._failed
+
+    def discard(self, n: int) -> None:
+        """Count `n` records an inline producer took and did not write (after a failed write)."""
+        self._discarded += n
+
+    def handlers(self) -> tuple[Callable[..., None], ...]:
+        """Inline logger: the writers behind can, cycle, wheel_command, wheel_feedback, truth and event, with the
+        same arguments, except event's fields, one mapping: a producer in the writing thread calls them directly
+        (no queue, no tuple per record) and hands what they raise to `record_failed`. Each writes at once; `pump`
+        closes the chunk when the flush is due."""
+        if self._thread is not None:
+            raise LogError("handlers() is for an inline RunLogger (the writer thread owns the file)")
+        return self._h_can, self._h_cycle, self._h_cmd, self._h_fb, self._h_truth, self._h_event
+
+    def pump(self) -> None:
+        """Inline logger: write what the logging methods queued, close the chunk when the flush interval has passed.
+        Call it after each batch (the log writer process: after each drain of the ring)."""
+        if self._thread is not None or self._result is not None:
+            return
+        try:
+            self._write_queued(False)
+            self._flush_if_due(False)
+        except Exception as e:  # as the writer thread: a bug or an unexpected library error stops the writing
+            self._error = f"writer failed: {type(e).__name__}: {e}"
+            self._failed = True
 
     def _note(self, f: RunFile, level: str, message: str, **fields: Any) -> None:
         try:

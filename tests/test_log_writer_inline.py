@@ -1,0 +1,199 @@
+"""The log writer process's one-thread drain (process_writer.drain into an inline RunLogger) writes every message
+of a real lockstep run exactly as the earlier two-thread path did (the drain queueing each record for a writer
+thread): the same messages (channel, log and publish time, sequence, bytes) read back by mcap's reader, the
+same counts and the same measured bus load."""
+
+import dataclasses
+import math
+import threading
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+from mcap.reader import make_reader
+
+from mwov_hil.log import channels as ch
+from mwov_hil.log import process_writer
+from mwov_hil.log.process_logger import (
+    F_CAN,
+    F_CMD,
+    F_CYCLE,
+    F_FB,
+    F_TRUTH,
+    SLOT_SIZE,
+    T_CAN,
+    T_CMD,
+    T_CYCLE,
+    T_EVENT,
+    T_FB,
+    T_TRUTH,
+    ProcessRunLogger,
+)
+from mwov_hil.log.ring import MORE, Ring
+from mwov_hil.log.writer import open_run_log
+from mwov_hil.runtime.compose import make_node
+from mwov_hil.runtime.node import NodeConfig
+from mwov_hil.scenarios import load_scenario
+from plant_emulator import EmulatorConfig, PlantEmulator
+
+START_NS = 1_700_000_000_000_000_000
+
+
+def _lockstep_into_ring(seconds: float) -> Ring:
+    """A lockstep run of case 2 (robust NNASMC, the emulator on a virtual bus) whose log records stay in a ring
+    (the controller's side of the log writer process, ProcessRunLogger, with no process behind it)."""
+    ring = Ring.create(slot_size=SLOT_SIZE, slots=1 << 15)
+    sink = ProcessRunLogger(None, ring, Path("unused"))  # type: ignore[arg-type]  # (the put side only)
+    sc = dataclasses.replace(load_scenario("case2"), duration_s=seconds)
+    chan = f"inline-{uuid.uuid4().hex}"
+    eb, cb = (can.Bus(interface="virtual", channel=chan) for _ in range(2))
+    emu = PlantEmulator(eb, sc, EmulatorConfig(lockstep=True))
+    th = threading.Thread(target=emu.run, daemon=True)
+    th.start()
+    node = make_node(cb, sc, "nnasmc-robust", node=NodeConfig(lockstep=True), keep_cycles_s=math.inf, sink=sink)
+    try:
+        node.startup()
+        node.run()
+    finally:
+        node.shutdown()
+        emu.stop()
+        th.join(3)
+        for b in (eb, cb):
+            b.shutdown()
+    assert ring.dropped == 0
+    return ring
+
+
+def _copy(ring: Ring) -> Ring:
+    other = Ring.create(slot_size=ring.slot, slots=ring.n)
+    other.mm[:] = ring.mm[:]
+    return Ring(other.fd, other.mm, ring.slot, ring.n)  # (reads the copied read and write positions)
+
+
+def _two_thread_drain(ring: Ring, log) -> None:
+    """The earlier drain, kept here as the reference: each record unpacked and queued for the writer thread."""
+    import json
+
+    recs = ring.take(1 << 20)
+    for rtype, off in recs:
+        mm = ring.mm
+        if rtype == T_CAN:
+            t, cid, tx, n, bt, data, flags, dlc, nb, name = F_CAN.unpack_from(mm, off)
+            log.can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, flags, dlc, name[:nb].decode())
+        elif rtype == T_CYCLE:
+            v = F_CYCLE.unpack_from(mm, off)
+            log.cycle(v[0], v[1:])
+        elif rtype == T_CMD:
+            v = F_CMD.unpack_from(mm, off)
+            log.wheel_command(v[0], v[1:5], v[5])
+        elif rtype == T_FB:
+            v = F_FB.unpack_from(mm, off)
+            log.wheel_feedback(v[0], v[1:5], v[5:9], v[9:13], v[13:17], v[17:21])
+        elif rtype == T_TRUTH:
+            log.truth(*F_TRUTH.unpack_from(mm, off))
+        elif rtype & ~MORE == T_EVENT:
+            whole = ring.assemble(rtype, off)
+            if whole is not None:
+                e = json.loads(whole[1])
+                log.event(int(e["t"]), e["l"], e["m"], **e.get("f", {}))
+    ring.release()
+
+
+def _messages(path: Path) -> list[tuple[str, int, int, int, bytes]]:
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
+                for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_thread_path(tmp_path):
+    ring = _lockstep_into_ring(1.0)
+    ref_ring = _copy(ring)
+    kw = dict(mode="hil-lockstep", config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS)
+    new = open_run_log(tmp_path / "new", "case2", "nnasmc-robust", inline=True, **kw)
+    while ring.backlog:  # in small drains, as the process does, with a chunk closed between some of them
+        process_writer.drain(ring, new, 700)
+        new._next_flush = 0.0  # (the flush interval has passed)
+        new.pump()
+    new.set_summary({"stopped_by": "end"})
+    s_new = new.close()
+    old = open_run_log(tmp_path / "old", "case2", "nnasmc-robust", idle_s=0.1, **kw)
+    _two_thread_drain(ref_ring, old)
+    old.set_summary({"stopped_by": "end"})
+    s_old = old.close()
+    assert s_new.error is None and s_old.error is None and s_new.dropped == s_old.dropped == 0
+    a, b = _messages(s_new.path), _messages(s_old.path)
+    assert s_new.counts == s_old.counts and s_new.counts[ch.CONTROL] >= 990 and len(a) > 8000
+    # every message but the closing event (stamped with the writer's own clock when the log closes)
+    assert a[-1][0] == b[-1][0] == ch.EVENTS
+    assert a[:-1] == b[:-1]  # (in the file's order: the chunks close at other points, the order is the same)
+    assert s_new.bus_load == s_old.bus_load and s_new.bus_load["buses"]
+
+
+def test_an_inline_logger_that_cannot_write_counts_the_rest_and_leaves_a_torn_file(tmp_path):
+    import os
+
+    log = open_run_log(tmp_path, "case2", "pid", mode="hil", config={}, attachments={}, inline=True)
+    h_can, h_cycle, *_ = log.handlers()
+    h_can(START_NS, 0x201, b"\x01" * 8, False, START_NS, 0, 8, "x")
+    try:  # a malformed record (a cycle has more fields): the handler raises, the policy skips it and says so
+        h_cycle(START_NS, (0.0,) * 50)
+    except Exception as e:
+        log.record_failed(e, "cycle")
+    assert not log.failed
+    fd = log._file._stream.fd
+    os.close(fd)
+    null = os.open(os.devnull, os.O_RDONLY)  # (the same fd number, now not writable: the next write fails)
+    assert null == fd
+    log._next_flush = 0.0
+    log.pump()  # the flush's write fails
+    assert log.failed
+    log.discard(3)
+    s = log.close()
+    assert s.torn and s.error and s.error.startswith("write failed") and s.dropped == 3
+
+
+@pytest.mark.realtime  # the loss bound is in wall-clock drain and flush intervals
+def test_a_sigkilled_writer_process_loses_at_most_about_100_ms_and_recover_repairs(tmp_path):
+    import os
+    import signal
+    import struct
+    import time
+
+    from mwov_hil.log.process_logger import open_process_run_log
+    from mwov_hil.log.recover import recover
+    from mwov_hil.log.synthetic import cycle_values
+    from mwov_hil.log.writer import DEFAULT_FLUSH_S
+
+    log = open_process_run_log(tmp_path, "case2", "pid", mode="hil", config={}, attachments={})
+    pack = struct.Struct("<4h").pack
+    try:
+        t0 = time.perf_counter()
+        k = 0
+        while k < 1500:  # 1.5 s at 1 kHz, in real time, the realistic mix
+            d = t0 + k * 1e-3 - time.perf_counter()
+            if d > 0:
+                time.sleep(d)
+            now = time.time_ns()
+            v = cycle_values(k)
+            log.can(now, 0x100, pack(1, 2, 3, 4), True, None, 0, 8, "x")
+            for i in range(4):
+                log.can(now, 0x201 + i, pack(k & 0x7FFF, i, 0, 0), False, now, 0, 8, "x")
+            log.cycle(now, v)
+            log.wheel_command(now, v[28:32], k)
+            log.wheel_feedback(now, v[8:12], v[12:16], (k, k, k, k), (1, 1, 1, 1), (0, 0, 0, 0))
+            k += 1
+        os.kill(log.proc.pid, signal.SIGKILL)
+    finally:
+        s = log.close()
+    assert s.torn and "mwov-hil recover" in (s.error or "")
+    out = tmp_path / "fixed.mcap"
+    recover(s.path, out)
+    with open(out, "rb") as f:
+        summ = make_reader(f).get_summary()
+    counts = {summ.channels[c].topic: n for c, n in summ.statistics.channel_message_counts.items()}
+    lost = k - counts.get(ch.CONTROL, 0)
+    print(f"SIGKILL of the writer process after {k} cycles: lost {lost}")
+    # the ring (one drain interval) and the open chunk (the flush interval and one drain interval): ~100 ms
+    assert 0 <= lost <= (0.100 + DEFAULT_FLUSH_S) * 1000
+    assert abs(counts[ch.CAN_TX] - counts[ch.CONTROL]) <= 1 and counts[ch.CAN_RX] > 4000  # (a chunk may end mid-cycle)
