@@ -4,6 +4,10 @@
   command, a feedback record, truth at 100 Hz, the poses derived from the cycle): RunLogger's handlers, the
   RunFile encoders and chunk writes, the bus-load meter, a chunk flush every 50 cycles, run synchronously
   in this thread (thread CPU time; no thread hand-off, no ring).
+- writer drain: the log writer process's own work for the same mix, hot, in one thread: the ring filled by the
+  controller's put side, drained 20 cycles at a time and written, a chunk closed every 50 cycles (thread CPU;
+  each side runs its own drain: the one-thread inline one, or the older drain into the queue plus the writer
+  thread's loop body).
 - writer process: the whole log writer process (`python -m mwov_hil.log.process_writer`, every thread) at 1 kHz
   in real time: this process paces a 1 kHz loop and puts the same mix into the shared-memory ring
   (ProcessRunLogger, as the controller does); the figure is the writer process's CPU (utime + stime from /proc)
@@ -78,6 +82,82 @@ def writer_us(cycles: int) -> float:
         import atexit
 
         atexit.unregister(log._atexit)
+    return statistics.median(out)
+
+
+def writer_drain_us(cycles: int) -> float:
+    """Median over 3 blocks of the log writer process's work per cycle, hot, in this thread (us): the ring filled
+    with `cycles` cycles of the mix by the controller's put side, then drained 20 cycles at a time (a 20 ms drain
+    at 1 kHz) and written, a chunk closed every 50 cycles. A checkout whose RunLogger has `handlers` runs its
+    one-thread drain (process_writer.drain into an inline RunLogger); an older one its drain into the queue, then
+    the writer thread's loop body, here."""
+    from mwov_hil.log import process_writer
+    from mwov_hil.log.process_logger import SLOT_SIZE, ProcessRunLogger
+    from mwov_hil.log.ring import Ring
+    from mwov_hil.log.synthetic import cycle_values
+    from mwov_hil.log.writer import RunLogger, start_run_file
+
+    inline = hasattr(RunLogger, "handlers")
+    per_drain = 20 * 8 + 2  # records of 20 cycles (8 a cycle, truth every 10th)
+    with tempfile.TemporaryDirectory(prefix="aux-drain-") as d:
+        rf = start_run_file(Path(d), "bench", "nnasmc", mode="hil", config={}, attachments={}, has_nn=True,
+                            start_ns=time.time_ns())
+        if inline:
+            log = RunLogger(rf, inline=True)  # type: ignore[call-arg]
+        else:
+            start = threading.Thread.start
+            threading.Thread.start = lambda self: None  # type: ignore[method-assign]  # its loop runs here
+            try:
+                log = RunLogger(rf, max_queue=1 << 22, idle_s=1.0)
+            finally:
+                threading.Thread.start = start  # type: ignore[method-assign]
+        ring = Ring.create(slot_size=SLOT_SIZE, slots=1 << 15)
+        put = ProcessRunLogger(None, ring, Path(d))  # type: ignore[arg-type]  # (the put side only)
+        pack = struct.Struct("<4h").pack
+        q = log._q
+        out = []
+        vals = [cycle_values(k) for k in range(1000)]
+        for block in range(4):
+            t0 = time.time_ns()
+            for k in range(block * cycles, (block + 1) * cycles):
+                now = t0 + k * 1_000_000
+                v = vals[k % 1000]
+                put.can(now, 0x100, pack(1, 2, 3, 4), True, None, 0, 8, "run-x")
+                for i in range(4):
+                    put.can(now, 0x201 + i, pack(k & 0x7FFF, i, 0, 0), False, now, 0, 8, "run-x")
+                put.cycle(now, v)
+                put.wheel_command(now, v[28:32], k)
+                put.wheel_feedback(now, v[8:12], v[12:16], (k, k, k, k), (1, 1, 1, 1), (0, 0, 0, 0))
+                if k % 10 == 0:
+                    put.truth(now, v[1], v[2], v[3], v[4])
+            assert ring.dropped == 0, "the ring is too small for --cycles"
+            c0 = time.thread_time()
+            drains = 0
+            while ring.backlog:
+                process_writer.drain(ring, log, per_drain)
+                drains += 1
+                due = drains % 5 in (2, 0)  # a chunk every 50 ms: after 40 ms, then 60 ms
+                if inline:
+                    if due:
+                        log._next_flush = 0.0
+                    log.pump()
+                else:
+                    while q:
+                        item = q.popleft()
+                        item[0](*item[1:])
+                    if due:
+                        rf.flush()
+            rf.flush()
+            if block:  # (the first block warms up)
+                out.append((time.thread_time() - c0) / cycles * 1e6)
+        if inline:
+            log.close()
+        else:
+            rf.finish()
+            import atexit
+
+            atexit.unregister(log._atexit)
+        ring.close()
     return statistics.median(out)
 
 
@@ -187,7 +267,8 @@ def main() -> None:
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.json:
-        out = {"writer": writer_us(a.cycles), "emulator": emulator_us(a.cycles)}
+        out = {"writer": writer_us(a.cycles), "writer drain": writer_drain_us(min(a.cycles, 3000)),
+               "emulator": emulator_us(a.cycles)}
         if a.seconds > 0:
             out["writer process"] = writer_process_us(a.seconds)
         print(json.dumps(out))
@@ -212,7 +293,7 @@ def main() -> None:
           f"{', O N alternating' if a.baseline_python else ''}; load {load0} at the start, {load} at the end)")
     print(f"{'':16s}" + "".join(f"{f'{n} r{r + 1}':>10s}" for n in rows for r in range(a.rounds))
           + "".join(f"{f'{n} med':>10s}" for n in rows) + ("   new/old" if a.baseline_python else ""))
-    for key in ("writer", "writer process", "emulator"):
+    for key in ("writer", "writer drain", "writer process", "emulator"):
         if key == "writer process" and a.seconds <= 0:
             continue
         med = {n: statistics.median(x[key] for x in v) for n, v in rows.items()}

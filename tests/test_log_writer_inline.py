@@ -197,3 +197,45 @@ def test_a_sigkilled_writer_process_loses_at_most_about_100_ms_and_recover_repai
     # the ring (one drain interval) and the open chunk (the flush interval and one drain interval): ~100 ms
     assert 0 <= lost <= (0.100 + DEFAULT_FLUSH_S) * 1000
     assert abs(counts[ch.CAN_TX] - counts[ch.CONTROL]) <= 1 and counts[ch.CAN_RX] > 4000  # (a chunk may end mid-cycle)
+
+
+def test_the_bus_load_meter_counts_arrays_as_it_counts_frames_one_by_one():
+    """RunLoadMeter.add_classic (a drain's frames as arrays) beside `can` (one by one), mixed and across its
+    4096-frame batches: the same summary as every frame through `can`, to the last bit of every float."""
+    import numpy as np
+
+    from mwov_hil.log.bus_load import BATCH, RunLoadMeter
+    from mwov_hil.log.schemas import F_ERR, F_EXT, F_FD
+
+    rng = np.random.default_rng(7)
+    n = 3 * BATCH + 123
+    t = START_NS + np.cumsum(rng.integers(50_000, 400_000, n))
+    ids = rng.integers(0, 0x800, n)
+    flags = np.zeros(n, np.int64)
+    ext = rng.random(n) < 0.05
+    flags[ext] = F_EXT
+    ids[ext] = rng.integers(0x800, 0x1FFFFFFF, int(ext.sum()))
+    flags[rng.random(n) < 0.01] = F_ERR
+    lens = rng.integers(0, 9, n)
+    data = rng.integers(0, 256, (n, 8)).astype(np.uint8)
+    for i in range(n):
+        data[i, lens[i]:] = 0
+    fd = rng.random(n) < 0.01  # (FD frames: only through `can`)
+    frames = [(int(t[i]), int(ids[i]), bytes(data[i, :lens[i]]) if not fd[i] else bytes(range(20)), False, int(t[i]),
+               int(flags[i] | (F_FD if fd[i] else 0)), -1, "b") for i in range(n)]
+    a, b = RunLoadMeter({"bitrate": 500_000}), RunLoadMeter({"bitrate": 500_000})
+    for f in frames:
+        a.can(*f)
+    i = 0
+    while i < n:
+        k = int(rng.integers(1, 700))
+        hi = min(n, i + k)
+        if fd[i:hi].any() or rng.random() < 0.2:
+            for f in frames[i:hi]:
+                b.can(*f)
+        else:
+            assert b.classic_ok(ids[i:hi], lens[i:hi], flags[i:hi])
+            b.add_classic(t[i:hi] / 1e9, ids[i:hi], data[i:hi], lens[i:hi], flags[i:hi], np.full(hi - i, -1), "b")
+        i = hi
+    sa, sb = a.summary(), b.summary()
+    assert sa == sb and sa["buses"]["b"]["frames"] == n

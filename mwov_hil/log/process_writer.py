@@ -1,9 +1,9 @@
 """`python -m mwov_hil.log.process_writer --fd FD`: drain the ring into a RunLogger (see process_logger).
 
-One thread: the drain writes each record as it unpacks it (an inline RunLogger), and closes the chunk at the
-first drain after the flush interval. A SIGKILL of this process loses what the ring holds (at most one drain
-interval, DRAIN_S) and the open chunk (the flush interval plus one drain interval): under docs/logging.md's
-~100 ms."""
+One thread: the drain writes each record as it unpacks it (an inline RunLogger), the bus-load meter takes the
+drain's frames as arrays, and the chunk closes at the end of every drain (the drain interval is the flush
+interval, 50 ms). A SIGKILL of this process loses what reached the ring since the last drain: at most one drain
+interval, docs/logging.md's ~100 ms with room to spare."""
 
 from __future__ import annotations
 
@@ -12,9 +12,14 @@ import json
 import os
 import select
 import signal
+import struct
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
+
+from mwov_hil.log.bus_load import RunLoadMeter
 
 from mwov_hil.log.errors import LogError
 from mwov_hil.log.process_logger import (
@@ -31,6 +36,7 @@ from mwov_hil.log.process_logger import (
     T_TRUTH,
 )
 from mwov_hil.log.ring import MORE, Ring
+from mwov_hil.log.schemas import F_EXT
 from mwov_hil.log.writer import RunLogger
 
 
@@ -55,8 +61,10 @@ def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
         log.discard(len(recs))
         ring.release()
         return len(recs)
-    h_can, h_cycle, h_cmd, h_fb, h_truth, h_event = log.handlers()
+    h_can, h_cycle, h_cmd, h_fb, h_truth, h_event = log.handlers(load_by_batch=True)
     names = _BUS_NAMES
+    can_offs: list[int] = []  # the CAN records written, for the bus-load meter
+    add_can = can_offs.append
     for i, (rtype, off) in enumerate(recs):
         try:
             if rtype == T_CAN:
@@ -67,6 +75,7 @@ def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
                     if len(names) < 64:
                         names[(name, nb)] = bus
                 h_can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, flags, dlc, bus)
+                add_can(off)
             elif rtype == T_CYCLE:
                 v = F_CYCLE.unpack_from(mm, off)
                 h_cycle(v[0], v[1:])
@@ -98,14 +107,50 @@ def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
             if log.failed:  # (an OSError): the rest of this drain is counted, never written
                 log.discard(len(recs) - i - 1)
                 break
+    if can_offs:
+        _meter_frames(ring, log.load_meter, can_offs)
     ring.release()
     return len(recs)
 
 
-#: how often the ring is drained: ~200 records at 1 kHz per wake-up (the ring holds ~3 s); a SIGKILL of this
-#: process loses at most this plus the open chunk (closed at the first drain after the 50 ms flush interval,
-#: so at most 70 ms old): 90 ms, docs/logging.md's ~100 ms
-DRAIN_S = 0.02
+#: the ring's CAN record (F_CAN) as a numpy record: the bus-load meter takes a drain's frames as arrays
+_CAN_DT = np.dtype({"names": ["t", "id", "tx", "n", "bt", "data", "flags", "dlc", "nb", "name"],
+                    "formats": ["<i8", "<u4", "u1", "u1", "<i8", ("u1", 64), "<i2", "<i2", "u1", "S63"],
+                    "offsets": [0, 8, 12, 13, 14, 22, 86, 88, 90, 91], "itemsize": F_CAN.size})
+assert struct.calcsize("<qIBBq64shhB") == 91 and _CAN_DT.itemsize == F_CAN.size
+
+
+def _meter_frames(ring: Ring, meter: RunLoadMeter, offs: list[int]) -> None:
+    """A drain's CAN frames into the bus-load meter, in order, as arrays (RunLoadMeter.add_classic: no tuple and
+    no Python per frame); frames of several buses, FD frames or odd IDs one by one as RunLogger did (`can`)."""
+    slot = ring.slot
+    first = 64 + 16  # the payload of slot 0 (ring.py's layout)
+    view = np.ndarray((ring.n,), dtype=_CAN_DT, buffer=ring.mm, offset=first, strides=(slot,))
+    try:
+        r = view[(np.array(offs, dtype=np.int64) - first) // slot]  # (a copy: the slots are released after this)
+    finally:
+        del view  # (no export of the map outlives the drain: the ring can close)
+    nb, name = int(r["nb"][0]), r["name"][0]
+    ids, lens = r["id"].astype(np.int64), r["n"].astype(np.int64)
+    flags = r["flags"].astype(np.int64)
+    unknown = flags < 0  # (as RunLogger's meter: a 29-bit ID inferred from its value)
+    flags[unknown] = np.where(ids[unknown] > 0x7FF, F_EXT, 0)
+    if bool((r["nb"] == nb).all() and (r["name"] == name).all()) and meter.classic_ok(ids, lens, flags):
+        bt, t = r["bt"], r["t"]
+        stamps = np.where(bt >= 0, bt, t).astype(np.float64) / 1e9
+        meter.add_classic(stamps, ids, r["data"][:, :8], lens, flags, r["dlc"], name[:nb].decode("utf-8", "replace"))
+        return
+    mm = ring.mm
+    for off in offs:
+        t, cid, tx, n, bt, data, fl, dlc, nb, name = F_CAN.unpack_from(mm, off)
+        meter.can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, fl, dlc, name[:nb].decode("utf-8", "replace"))
+
+
+#: how often the ring is drained, and the chunk closed (the writer's flush interval): ~420 records at 1 kHz per
+#: wake-up (the ring holds ~3 s). A SIGKILL of this process loses what the ring got since the last drain, at most
+#: this (the open chunk is empty after each drain): docs/logging.md's ~100 ms. Measured against 20 ms drains with a
+#: chunk every 50 ms: fewer wake-ups, ~0.9 of that process's CPU at 1 kHz (docs/performance.md)
+DRAIN_S = 0.05
 
 
 def main() -> int:
@@ -134,7 +179,7 @@ def main() -> int:
         log = open_run_log(Path(req["log_dir"]), req["scenario"], req["controller"], mode=req["mode"],
                            config=req["config"], has_nn=req.get("has_nn"), live=live, split=split,
                            attachments={k: base64.b64decode(v) for k, v in req["attachments"].items()},
-                           foxglove=fox, ros2=bool(req.get("ros2")), inline=True)
+                           foxglove=fox, ros2=bool(req.get("ros2")), inline=True, flush_interval_s=DRAIN_S)
     except (LogError, OSError, ValueError) as e:
         if fox is not None:
             fox.close()
@@ -147,7 +192,7 @@ def main() -> int:
     # them: records move on only as fast as the file writer's queue has room, so that queue never drops.
     while True:
         n = drain(ring, log)
-        log.pump()  # the chunk closes at the first drain after the flush interval
+        log.pump()  # the chunk closes (each drain is at least one flush interval after the last)
         if select.select([sys.stdin], [], [], 0)[0]:
             line = sys.stdin.readline()
             if not line:  # the controller closed the pipe without saying close: it died
@@ -159,7 +204,7 @@ def main() -> int:
         if os.getppid() != parent:  # the controller was killed: finish what it handed us
             break
         if n < 1000:
-            # Wake every DRAIN_S: ~200 records per wake-up at 1 kHz amortise the per-wake cost
+            # Wake every DRAIN_S: ~420 records per wake-up at 1 kHz amortise the per-wake cost
             time.sleep(DRAIN_S)
     while ring.backlog:  # finish what was handed over
         if not drain(ring, log):

@@ -545,14 +545,22 @@ class RunLogger:
         """Count `n` records an inline producer took and did not write (after a failed write)."""
         self._discarded += n
 
-    def handlers(self) -> tuple[Callable[..., None], ...]:
+    def handlers(self, load_by_batch: bool = False) -> tuple[Callable[..., None], ...]:
         """Inline logger: the writers behind can, cycle, wheel_command, wheel_feedback, truth and event, with the
         same arguments, except event's fields, one mapping: a producer in the writing thread calls them directly
         (no queue, no tuple per record) and hands what they raise to `record_failed`. Each writes at once; `pump`
-        closes the chunk when the flush is due."""
+        closes the chunk when the flush is due. `load_by_batch`: the can writer leaves the bus-load meter out; the
+        producer hands it the frames written, in order, as arrays (`load_meter.add_classic`)."""
         if self._thread is not None:
             raise LogError("handlers() is for an inline RunLogger (the writer thread owns the file)")
-        return self._h_can, self._h_cycle, self._h_cmd, self._h_fb, self._h_truth, self._h_event
+        h_can = self._file.can if load_by_batch else self._h_can
+        return h_can, self._h_cycle, self._h_cmd, self._h_fb, self._h_truth, self._h_event
+
+    @property
+    def load_meter(self) -> Any:
+        """The run's bus-load meter (log/bus_load.RunLoadMeter): an inline producer's `handlers(load_by_batch=True)`
+        feeds it."""
+        return self._load
 
     def pump(self) -> None:
         """Inline logger: write what the logging methods queued, close the chunk when the flush interval has passed.
