@@ -25,6 +25,7 @@ analysis; it is sent on the same bus unless its ID collides with the drive proto
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -44,7 +45,7 @@ from mwov_hil.protocol import (
 )
 from mwov_hil.realtime.loop import RateLoop
 from mwov_hil.scenarios import Scenario
-from plant_emulator.devices import DeviceLimits, DeviceSet, get_device_class
+from plant_emulator.devices import DeviceLimits, DeviceSet, get_device_class, native_compiled
 from plant_emulator.devices.setup import DeviceSetup, wired
 from plant_emulator.faults import FaultInjector
 
@@ -63,6 +64,9 @@ class EmulatorConfig:
     drives: DriveConfig = field(default_factory=lambda: build_config(DEFAULT_DRIVE))
     #: the drives as they ship or as the twin's defaults have them, and settings made on them
     device_setup: DeviceSetup = field(default_factory=DeviceSetup)
+    #: the native twin's period compiled (devices/native_compiled.py) where numba is installed, no fault is
+    #: injected and the plant steps compiled; False (or MWOV_HIL_EMULATOR_PERIOD=python): the Python reference
+    compiled_period: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.cmd_timeout_s) and self.cmd_timeout_s > 0):  # inf would disable the watchdog
@@ -146,6 +150,16 @@ class PlantEmulator:
         if scenario.faults.active and self.cfg.lockstep:
             raise ValueError("fault injection needs real-time mode: in lockstep a lost frame would stall the run")
         self._accept_extended = self.devices.accepts_extended
+        # the period's torque checks, drivers' torques, plant step and feedback encode compiled (the same frames,
+        # states and counts, tests/test_emulator_compiled.py): only the native twin has it, and not with faults
+        use = getattr(self.devices, "use_compiled", None)
+        want = bool(use is not None and self.cfg.compiled_period and self._no_faults
+                    and os.environ.get("MWOV_HIL_EMULATOR_PERIOD", "").lower() != "python"
+                    and getattr(self.plant, "compiled_step", False))
+        if want and not native_compiled.warm():
+            self.on_event("compiling the plant emulator's period kernels once (a few s of one core; cached, later runs "
+                          "start at once)")
+        self._compiled = want and bool(use())  # type: ignore[misc]
         self.devices.lockstep_mode = self.cfg.lockstep
         self._now = 0.0  # wall time of the current tick (for delayed frames)
         self._loop: RateLoop | None = None  # real time, sync-driven twins: the deadlines (see _catch_up)
@@ -273,7 +287,12 @@ class PlantEmulator:
         if self._outbox_depth > 0 or self._outbox is None:
             return
         held, self._outbox = self._outbox, None
-        if self._send_classic is not None and all(type(m) is tuple for m in held):
+        self._send_held(held)
+
+    def _send_held(self, held: list[can.Message | tuple[int, bytes]], classic_tried: bool = False) -> None:
+        """`_flush`'s send: classic frames given as (id, data) in one `send_classic_batch`, else in one `send_batch`,
+        else one by one (each failure counted). `classic_tried`: send_classic_batch has just failed for them."""
+        if not classic_tried and self._send_classic is not None and all(type(m) is tuple for m in held):
             try:
                 self._send_classic(held)  # type: ignore[arg-type]
                 self.frames_sent += len(held)
@@ -303,6 +322,22 @@ class PlantEmulator:
 
     def send_feedback(self, glitch: dict[int, float] | None = None) -> None:
         st = self.plant.state
+        if self._compiled and not glitch:
+            frames = self.devices.feedback_compiled(st)  # type: ignore[attr-defined]
+            send = self._send_classic
+            if send is not None and self._outbox is None:
+                try:
+                    send(frames)
+                    self.frames_sent += len(frames)
+                except (can.CanError, OSError):
+                    self._send_held(frames, classic_tried=True)
+                return
+            self._hold()
+            try:
+                self._send_many(frames)
+            finally:
+                self._flush()
+            return
         self._hold()
         try:
             self.devices.send_feedback(st[0:4], st[4:8], self.steps, glitch)
@@ -346,19 +381,33 @@ class PlantEmulator:
     def advance(self, periods: int = 1) -> None:
         if not self.devices.running:
             return
+        if self._compiled and periods >= 1:
+            step, plant, dt = self.devices.step_compiled, self.plant, self.dt  # type: ignore[attr-defined]
+            for j in range(periods):
+                zero = step(plant, dt)  # (the drivers' torques do not change between the periods)
+                if j == 0:
+                    self._zero_clock(zero)
+                self._stepped()
+            return
         u = self.devices.torques(self.plant.state[4:8])
-        if u != [0.0, 0.0, 0.0, 0.0]:
+        self._zero_clock(u == [0.0, 0.0, 0.0, 0.0])
+        for _ in range(periods):
+            self.plant.step(u, self.dt)
+            self._stepped()
+
+    def _zero_clock(self, zero: bool) -> None:
+        if not zero:
             self.zero_since = None
         elif self.zero_since is None:
             self.zero_since = self._now
-        for _ in range(periods):
-            self.plant.step(u, self.dt)
-            self.steps += 1
-            if self.steps % self.cfg.truth_every == 0:
-                self.send_truth()
-                if self.on_truth is not None:
-                    x, y, phi = self.plant.pose
-                    self.on_truth(self.t_s, x, y, math.atan2(math.sin(phi), math.cos(phi)))
+
+    def _stepped(self) -> None:
+        self.steps += 1
+        if self.steps % self.cfg.truth_every == 0:
+            self.send_truth()
+            if self.on_truth is not None:
+                x, y, phi = self.plant.pose
+                self.on_truth(self.t_s, x, y, math.atan2(math.sin(phi), math.cos(phi)))
 
     # -- loops --------------------------------------------------------------------------------
     def stop(self) -> None:

@@ -117,6 +117,7 @@ class CompiledPlant(Plant):
         self._env_buf = np.empty(3 * (1 + 2 * n))
         self._s = np.empty(11)
         self._ua = np.empty(4)
+        self._lim_f = float(self._lim)
         rk4(self._c, self._s.copy(), self._ua, self._env_buf.copy(), 0, 1e-3)  # compile (or load) now
 
     def step(self, u: Any, dt: float) -> None:
@@ -125,6 +126,15 @@ class CompiledPlant(Plant):
             return
         ua = self.saturate(u)
         self.applied = ua
+        self._ua[:] = ua
+        n, h, t = self._stage(dt)
+        rk4(self._c, self._s, self._ua, self._env_buf, n, h)
+        self.state = self._s.tolist()
+        self.t = t
+
+    def _stage(self, dt: float) -> tuple[int, float, float]:
+        """The environment at Plant.step's stage times into the env buffer and the state into the state buffer;
+        (substeps, substep, the time after the step)."""
         n = self.cfg.substeps
         h = dt / n
         hh = 0.5 * h
@@ -136,11 +146,25 @@ class CompiledPlant(Plant):
             e += env(t + h)
             t += h
         self._env_buf[:] = e
-        self._ua[:] = ua
         self._s[:] = self.state
-        rk4(self._c, self._s, self._ua, self._env_buf, n, h)
+        return n, h, t
+
+    def step_with(self, kernel: Any, dt: float, *args: Any) -> Any:
+        """`step(u, dt)` with u and the saturation computed by a compiled `kernel(c, s, ua, env, n, h, limit, *args)`
+        that fills ua as `saturate` does and then calls `rk4(c, s, ua, env, n, h)` (the plant emulator's drivers'
+        torques and this step in one call, plant_emulator/devices/native_compiled.py); returns what kernel
+        returns. Only without state-dependent friction (`compiled_step`)."""
+        n, h, t = self._stage(dt)
+        r = kernel(self._c, self._s, self._ua, self._env_buf, n, h, self._lim_f, *args)
+        self.applied = self._ua.tolist()
         self.state = self._s.tolist()
         self.t = t
+        return r
+
+    @property
+    def compiled_step(self) -> bool:
+        """Does `step` run the compiled RK4 (no state-dependent friction)? (Then `step_with` may be used.)"""
+        return self._fric is None
 
 
 def make_plant(cfg: PlantConfig, pose0: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Plant:

@@ -1,0 +1,184 @@
+"""The native twin's compiled period (plant_emulator/devices/native_compiled.py) against the Python reference path:
+the same frames on the wire bit for bit, the same plant states, the same rejections and counts, over a long
+randomised stream of good and bad frames on the real loopback bus."""
+
+import math
+import random
+import shutil
+import tempfile
+
+import can
+import numpy as np
+import pytest
+
+from mwov_hil.model.plant_compiled import HAVE_COMPILED
+from mwov_hil.protocol import (
+    HOST_COMMAND_ID,
+    WHEEL_TORQUE_CMD_ID,
+    Command,
+    DriverFault,
+    DriverState,
+    HostCommand,
+    encode_host_command,
+)
+from mwov_hil.protocol.codec import pack_raw
+from mwov_hil.protocol.clamp import DEFAULT_CLAMP_STATS
+from mwov_hil.protocol.layout import layouts
+from mwov_hil.scenarios import load_scenario
+from plant_emulator import EmulatorConfig, PlantEmulator
+
+pytestmark = pytest.mark.skipif(not HAVE_COMPILED, reason="numba is not installed: there is no compiled period")
+
+_TORQUE = layouts()["WheelTorqueCmd"]
+
+
+def _torque_frame(raw: tuple[int, int, int, int], counter: int) -> bytes:
+    return pack_raw(_TORQUE, {"Torque1": raw[0], "Torque2": raw[1], "Torque3": raw[2], "Torque4": raw[3],
+                              "Counter": counter})
+
+
+def _stream(seed: int, n: int) -> list[tuple[float, list[can.Message]]]:
+    """(time step s, the frames of one period): commands with good, repeated, late and skipped counters, torques
+    over the drivers' limit, bad CRCs, short and long frames, other IDs, extended, remote and error frames, enables,
+    disables, emergency stops and fault clears on random nodes, and gaps long enough to trip the watchdog."""
+    rnd = random.Random(seed)
+    c, hc = 0, 0
+    out = []
+
+    def msg(can_id: int, data: bytes, **kw: object) -> can.Message:
+        return can.Message(arbitration_id=can_id, data=data, is_extended_id=kw.pop("ext", False), **kw)  # type: ignore[arg-type]
+
+    for k in range(n):
+        frames = []
+        r = rnd.random()
+        if k < 2 or r < 0.03:
+            cmd = Command.ENABLE if k < 2 else rnd.choice(list(Command))
+            mask = 0xF if k < 2 else rnd.randrange(16)
+            frames.append(msg(HOST_COMMAND_ID, encode_host_command(HostCommand(cmd, mask, hc))))
+            hc = (hc + 1) % 16
+        nf = rnd.choice((0, 1, 1, 1, 1, 1, 1, 2, 3))
+        for _ in range(nf):
+            raw = tuple(rnd.choice((rnd.randrange(-4096, 4096), rnd.randrange(-200, 200), 4095, -4096))
+                        for _ in range(4))
+            q = rnd.random()
+            if q < 0.04:
+                cnt = (c - 1) % 16  # a repeat: stale
+            elif q < 0.08:
+                cnt = (c - rnd.randrange(2, 9)) % 16  # late: out of order (or a re-sync)
+            elif q < 0.12:
+                c = (c + rnd.randrange(1, 7)) % 16  # frames lost: skipped
+                cnt = c
+                c = (c + 1) % 16
+            else:
+                cnt = c
+                c = (c + 1) % 16
+            data = _torque_frame(raw, cnt)  # type: ignore[arg-type]
+            q = rnd.random()
+            if q < 0.04:
+                data = data[:-1] + bytes([data[-1] ^ (1 << rnd.randrange(8))])  # bad CRC
+            elif q < 0.06:
+                data = data[:rnd.randrange(0, 8)]  # short
+            elif q < 0.07:
+                frames.append(msg(WHEEL_TORQUE_CMD_ID, data, ext=True))  # extended: not the drivers'
+                continue
+            elif q < 0.08:
+                frames.append(can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, is_remote_frame=True, dlc=8,
+                                          is_extended_id=False))
+                continue
+            frames.append(msg(WHEEL_TORQUE_CMD_ID, data))
+        if rnd.random() < 0.03:
+            frames.append(msg(rnd.choice((0x555, 0x201, 0x7FF, 0x000)), bytes(rnd.randrange(9))))  # other IDs
+        if rnd.random() < 0.01:
+            frames.append(can.Message(arbitration_id=0x4, is_error_frame=True, data=bytes(8), is_extended_id=False))
+        if rnd.random() < 0.1:
+            rnd.shuffle(frames)
+        dt = 0.025 if rnd.random() < 0.01 else 0.001  # a gap past the 20 ms watchdog
+        out.append((dt, frames))
+    return out
+
+
+def _run(compiled: bool, stream: list[tuple[float, list[can.Message]]]) -> tuple:
+    base = tempfile.mkdtemp(prefix="emc-")
+    eb = can.Bus(interface="loopback", channel="c", base_dir=base)
+    hb = can.Bus(interface="loopback", channel="c", base_dir=base, backlog=4000)
+    clamp0 = (dict(DEFAULT_CLAMP_STATS.clamped), dict(DEFAULT_CLAMP_STATS.non_finite))
+    events: list[str] = []
+    try:
+        emu = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig(compiled_period=compiled),
+                            on_event=events.append)
+        assert emu._compiled is compiled  # (both paths really run)
+        hb.recv_batch(0.0)
+        now, per = 1.0, []
+        for k, (dt, frames) in enumerate(stream):
+            now += dt
+            emu._now = now
+            for m in frames:
+                hb.send(m)
+            done = emu.drain(now)
+            emu.devices.tick(now, k)
+            emu.advance(1)
+            emu.send_feedback()
+            if k % 50 == 0:
+                emu.devices.send_status()
+            per.append((done, [(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)], list(emu.plant.state),
+                        emu.plant.t, emu.plant.applied, emu.zero_since))
+        d = emu.devices
+        clamp = ({k: v - clamp0[0].get(k, 0) for k, v in DEFAULT_CLAMP_STATS.clamped.items()},
+                 {k: v - clamp0[1].get(k, 0) for k, v in DEFAULT_CLAMP_STATS.non_finite.items()})
+        return (per, emu.frames_rx, emu.frames_sent, emu.other_frames, emu.send_errors, d.rx_rejected,
+                d.watchdog_trips, emu.steps, d.decoder.counters.as_dict(), dict(d.decoder.e2e.skipped),
+                d.decoder.e2e.skipped_total, [(x.state, x.faults, x.torque_cmd_nm, x.limited, x.rx_errors)
+                                              for x in d.drivers], d.last_cmd_wall, clamp,
+                [e for e in events if not e.startswith("compiling")])  # (a cold kernel cache says so once)
+    finally:
+        eb.shutdown()
+        hb.shutdown()
+        shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(seed):
+    stream = _stream(seed, 1500)
+    py, jit = _run(False, stream), _run(True, stream)
+    for k, (a, b) in enumerate(zip(py[0], jit[0])):
+        assert a == b, k  # the answers, plant state, time, applied torque, zero-torque clock of every period
+    assert py[1:] == jit[1:]
+    counts = py[8]
+    # the stream has every kind of rejection, and torques over the limit, watchdog trips and lost frames
+    assert all(counts[x] > 0 for x in ("accepted", "bad_crc", "stale", "out_of_order", "wrong_dlc", "unknown_id",
+                                       "skipped"))
+    assert py[3] > 0 and py[5] > 0 and py[6] > 0 and py[12] is not None
+    assert any(lim for _, _, _, lim, _ in py[11]) or any(st != DriverState.ENABLED for st, *_ in py[11])
+
+
+def test_the_compiled_feedback_encodes_every_value_as_the_python_encoder_does():
+    """Angles past the wrap, huge (the Python encoder's unbounded ints), NaN and inf; velocities past the clamp and
+    NaN; every status: the same bytes and the same clamp and NaN counts, and counters that move on alike."""
+    base = tempfile.mkdtemp(prefix="emc-")
+    eb = can.Bus(interface="loopback", channel="f", base_dir=base)
+    try:
+        d = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig()).devices
+        rnd = random.Random(7)
+        specials = [math.nan, math.inf, -math.inf, 1e300, -1e300, 2.0 ** 58, 838.86075, -838.86085, 65.535, -65.537,
+                    0.00005, -0.00005, 0.001, -0.001, 0.0, -0.0]
+        for k in range(3000):
+            st = [rnd.choice(specials) if rnd.random() < 0.2 else rnd.uniform(-3000, 3000) for _ in range(4)]
+            st += [rnd.choice(specials) if rnd.random() < 0.2 else rnd.uniform(-80, 80) for _ in range(4)]
+            for x in d.drivers:
+                x.state = rnd.choice(list(DriverState))
+                x.faults = DriverFault(rnd.randrange(128))
+                x.limited = rnd.random() < 0.5
+            c0 = d._fbc.copy()
+            s0 = (dict(DEFAULT_CLAMP_STATS.clamped), dict(DEFAULT_CLAMP_STATS.non_finite))
+            ref = d.feedback_frames(st[0:4], st[4:8])
+            s1 = (dict(DEFAULT_CLAMP_STATS.clamped), dict(DEFAULT_CLAMP_STATS.non_finite))
+            c1 = d._fbc.copy()
+            d._fbc[:] = c0
+            got = d.feedback_compiled(st)
+            assert got == ref, (k, st)
+            assert (dict(DEFAULT_CLAMP_STATS.clamped), dict(DEFAULT_CLAMP_STATS.non_finite)) == tuple(
+                {key: 2 * v - a.get(key, 0) for key, v in b.items()} for a, b in zip(s0, s1)), k
+            assert np.array_equal(d._fbc, c1)
+    finally:
+        eb.shutdown()
+        shutil.rmtree(base, ignore_errors=True)
