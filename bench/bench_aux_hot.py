@@ -16,6 +16,9 @@ Run: python bench/bench_aux_hot.py [--cycles 5000] [--rounds 3] [--seconds 10]
          [--baseline-python OTHER/.venv/bin/python]
      (with --baseline-python: O N alternating, each side in its own process from its own checkout's directory,
      so that it runs its own code; one table of medians per round)
+     python bench/bench_aux_hot.py --emulator-ab [--cycles 5000] [--rounds 5]
+     (the emulator period stage by stage, the Python period and the compiled one (devices/native_compiled.py) of
+     this checkout in one process, blocks alternating: the comparison that holds under load)
 """
 
 from __future__ import annotations
@@ -178,14 +181,110 @@ def emulator_us(cycles: int) -> float:
         shutil.rmtree(base, ignore_errors=True)
 
 
+class _EmuRig:
+    """One emulator (the Python period or the compiled one) on its own loopback channel, its drivers enabled, and
+    a host member that sends its torque commands and reads its answers."""
+
+    STAGES = ("drain", "tick", "advance", "feedback")
+
+    def __init__(self, compiled: bool) -> None:
+        import can
+
+        from mwov_hil.bus.loopback import LoopbackBus
+        from mwov_hil.protocol import HOST_COMMAND_ID, Command, HostCommand, RollingCounter, encode_host_command
+        from mwov_hil.scenarios import load_scenario
+        from plant_emulator.emulator import EmulatorConfig, PlantEmulator
+
+        self.base = tempfile.mkdtemp(prefix="aux-")
+        ch = "e" + uuid.uuid4().hex[:6]
+        self.host, self.dev = LoopbackBus(channel=ch, base_dir=self.base), LoopbackBus(channel=ch, base_dir=self.base)
+        self.emu = PlantEmulator(self.dev, load_scenario("case2"), EmulatorConfig(compiled_period=compiled))
+        if self.emu._compiled is not compiled:
+            raise SystemExit("the compiled period is not available here (numba?)")
+        self.host.send(can.Message(arbitration_id=HOST_COMMAND_ID, is_extended_id=False,
+                                   data=encode_host_command(HostCommand(Command.ENABLE, 0xF, 0))))
+        self.emu.drain(time.perf_counter())
+        self.host.recv_batch(0.0)
+        self.counter = RollingCounter()
+        self.k = 0
+
+    def block(self, cycles: int) -> dict[str, float]:
+        """Mean thread CPU (us) of each stage of `cycles` periods."""
+        from mwov_hil.protocol import WHEEL_TORQUE_CMD_ID, TorqueCommand, encode_torque_command
+
+        emu, host, clock = self.emu, self.host, time.thread_time_ns
+        sums = [0, 0, 0, 0]
+        for _ in range(cycles):
+            host.send_classic(WHEEL_TORQUE_CMD_ID,
+                              encode_torque_command(TorqueCommand((0.1, 0.2, -0.1, 0.05), self.counter.next())))
+            now = time.perf_counter()
+            emu._now = now
+            t0 = clock()
+            emu.drain(now)
+            t1 = clock()
+            emu.devices.tick(now, self.k)
+            t2 = clock()
+            emu.advance(1)
+            t3 = clock()
+            emu.send_feedback(None)
+            t4 = clock()
+            sums[0] += t1 - t0
+            sums[1] += t2 - t1
+            sums[2] += t3 - t2
+            sums[3] += t4 - t3
+            self.k += 1
+            host.recv_frames(0.0)
+        if emu.devices.rx_rejected:
+            raise SystemExit(f"emulator rejected {emu.devices.rx_rejected} commands")
+        return {n: v / cycles / 1e3 for n, v in zip(self.STAGES, sums)}
+
+    def close(self) -> None:
+        import shutil
+
+        self.host.shutdown()
+        self.dev.shutdown()
+        shutil.rmtree(self.base, ignore_errors=True)
+
+
+def emulator_ab(cycles: int, rounds: int) -> None:
+    """The Python and the compiled emulator period in one process, blocks alternating (P C P C ...), stage by stage:
+    medians of the rounds (a warm-up block each first)."""
+    rigs = {"python": _EmuRig(False), "compiled": _EmuRig(True)}
+    try:
+        for r in rigs.values():
+            r.block(max(cycles // 5, 200))
+        got: dict[str, list[dict[str, float]]] = {n: [] for n in rigs}
+        with open("/proc/loadavg") as f:
+            load0 = f.read().split()[0]
+        for _ in range(rounds):
+            for n, r in rigs.items():
+                got[n].append(r.block(cycles))
+        with open("/proc/loadavg") as f:
+            load = f.read().split()[0]
+    finally:
+        for r in rigs.values():
+            r.close()
+    print(f"the emulator's period hot, us of thread CPU per period (median of {rounds} alternating blocks of {cycles}; "
+          f"load {load0} at the start, {load} at the end)")
+    print(f"{'':12s}{'python':>10s}{'compiled':>10s}{'c/p':>8s}")
+    for st in _EmuRig.STAGES + ("period",):
+        med = {n: statistics.median(sum(x.values()) if st == "period" else x[st] for x in v) for n, v in got.items()}
+        print(f"{st:12s}{med['python']:10.2f}{med['compiled']:10.2f}{med['compiled'] / med['python']:8.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=5000)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=10.0, help="the writer process's real-time run (0: none)")
     ap.add_argument("--baseline-python", default=None, metavar="PY")
+    ap.add_argument("--emulator-ab", action="store_true",
+                    help="the emulator's Python and compiled periods of this checkout, in one process, stage by stage")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.emulator_ab:
+        emulator_ab(a.cycles, a.rounds)
+        return
     if a.json:
         out = {"writer": writer_us(a.cycles), "emulator": emulator_us(a.cycles)}
         if a.seconds > 0:

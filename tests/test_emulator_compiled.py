@@ -37,8 +37,8 @@ def _torque_frame(raw: tuple[int, int, int, int], counter: int) -> bytes:
                               "Counter": counter})
 
 
-def _stream(seed: int, n: int) -> list[tuple[float, list[can.Message]]]:
-    """(time step s, the frames of one period): commands with good, repeated, late and skipped counters, torques
+def _stream(seed: int, n: int) -> list[tuple[float, int, list[can.Message]]]:
+    """(time step s, plant periods, the frames of one period): commands with good, repeated, late and skipped counters, torques
     over the drivers' limit, bad CRCs, short and long frames, other IDs, extended, remote and error frames, enables,
     disables, emergency stops and fault clears on random nodes, and gaps long enough to trip the watchdog."""
     rnd = random.Random(seed)
@@ -93,11 +93,12 @@ def _stream(seed: int, n: int) -> list[tuple[float, list[can.Message]]]:
         if rnd.random() < 0.1:
             rnd.shuffle(frames)
         dt = 0.025 if rnd.random() < 0.01 else 0.001  # a gap past the 20 ms watchdog
-        out.append((dt, frames))
+        periods = rnd.choice((1,) * 20 + (0, 2, 3, 13))  # 0: no period passed; several: the loop came late
+        out.append((dt, periods, frames))
     return out
 
 
-def _run(compiled: bool, stream: list[tuple[float, list[can.Message]]]) -> tuple:
+def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]]) -> tuple:
     base = tempfile.mkdtemp(prefix="emc-")
     eb = can.Bus(interface="loopback", channel="c", base_dir=base)
     hb = can.Bus(interface="loopback", channel="c", base_dir=base, backlog=4000)
@@ -109,14 +110,14 @@ def _run(compiled: bool, stream: list[tuple[float, list[can.Message]]]) -> tuple
         assert emu._compiled is compiled  # (both paths really run)
         hb.recv_batch(0.0)
         now, per = 1.0, []
-        for k, (dt, frames) in enumerate(stream):
+        for k, (dt, periods, frames) in enumerate(stream):
             now += dt
             emu._now = now
             for m in frames:
                 hb.send(m)
             done = emu.drain(now)
             emu.devices.tick(now, k)
-            emu.advance(1)
+            emu.advance(periods)
             emu.send_feedback()
             if k % 50 == 0:
                 emu.devices.send_status()
