@@ -38,9 +38,10 @@ def _torque_frame(raw: tuple[int, int, int, int], counter: int) -> bytes:
 
 
 def _stream(seed: int, n: int) -> list[tuple[float, int, list[can.Message]]]:
-    """(time step s, plant periods, the frames of one period): commands with good, repeated, late and skipped counters, torques
-    over the drivers' limit, bad CRCs, short and long frames, other IDs, extended, remote and error frames, enables,
-    disables, emergency stops and fault clears on random nodes, and gaps long enough to trip the watchdog."""
+    """(time step s, plant periods, the frames of one period): commands with good, repeated, late and skipped
+    counters, torques over the drivers' limit, bad CRCs, short and long frames, other IDs, extended, remote and error
+    frames, enables, disables, emergency stops and fault clears on random nodes, gaps long enough to trip the
+    watchdog, and periods where the plant advances 0 or several steps."""
     rnd = random.Random(seed)
     c, hc = 0, 0
     out = []
