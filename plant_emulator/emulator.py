@@ -395,6 +395,22 @@ class PlantEmulator:
             self.plant.step(u, self.dt)
             self._stepped()
 
+    def _step_and_answer(self, periods: int, glitch: dict[int, float] | None) -> None:
+        """`advance(periods)` (none: 0), then `send_feedback(glitch)`. With the compiled period, a ground-truth frame
+        that falls due in these periods goes to the bus in one send with the feedback (the same frames in the same
+        order; one doorbell, one wake-up of each reader, instead of two every 10 ms)."""
+        te = self.cfg.truth_every
+        hold = self._compiled and periods > 0 and self.cfg.truth_id is not None and self.steps % te + periods >= te
+        if hold:
+            self._hold()
+        try:
+            if periods:
+                self.advance(periods)
+            self.send_feedback(glitch)
+        finally:
+            if hold:
+                self._flush()
+
     def _zero_clock(self, zero: bool) -> None:
         if not zero:
             self.zero_since = None
@@ -497,13 +513,16 @@ class PlantEmulator:
                 for cid, d in self.faults.due(now):  # delayed frames (also heartbeats before the first enable)
                     self._put(cid, d)
             # integrate the wall-clock time that passed (a sync-driven twin may have caught up already)
+            periods = 0
             if k > self._last_k:
-                self.advance(k - self._last_k if self._last_k >= 0 else 1)
+                periods = k - self._last_k if self._last_k >= 0 else 1
                 self._last_k = k
             if sync:
+                if periods:
+                    self.advance(periods)
                 self._glitch = glitch or self._glitch  # goes out with the answer to the next SYNC
             else:
-                self.send_feedback(glitch)
+                self._step_and_answer(periods, glitch)
             if k >= next_status:  # not `k % n == 0`: after an overrun k jumps and would skip heartbeats
                 dev.send_status()
                 next_status = (k // status_every + 1) * status_every
@@ -541,10 +560,14 @@ class PlantEmulator:
             done = self.handle(msg, now)
             started = dev.running and not was_running
             if done:
-                if dev.running and dev.lockstep_step():
-                    self.advance(1)
-                if dev.running or dev.sync_driven:
-                    self.send_feedback()
+                if self._compiled:  # (the native twin: one period per command set, an answer while running)
+                    if dev.running:
+                        self._step_and_answer(1, None)
+                else:
+                    if dev.running and dev.lockstep_step():
+                        self.advance(1)
+                    if dev.running or dev.sync_driven:
+                        self.send_feedback()
             elif started:
                 # the state at t = 0, for the controller's first cycle; not when the frame that started
                 # the plant was itself a complete command (a drive without an enable, such as the C620),

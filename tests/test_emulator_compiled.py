@@ -118,8 +118,7 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]]) -> 
                 hb.send(m)
             done = emu.drain(now)
             emu.devices.tick(now, k)
-            emu.advance(periods)
-            emu.send_feedback()
+            emu._step_and_answer(periods, None)  # (the loops' advance + send_feedback)
             if k % 50 == 0:
                 emu.devices.send_status()
             per.append((done, [(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)], list(emu.plant.state),
@@ -184,3 +183,37 @@ def test_the_compiled_feedback_encodes_every_value_as_the_python_encoder_does():
     finally:
         eb.shutdown()
         shutil.rmtree(base, ignore_errors=True)
+
+
+def test_a_truth_frame_due_goes_out_with_the_feedback_in_one_send():
+    """With the compiled period the 100 Hz ground-truth frame and the period's four feedback frames are one
+    send_classic_batch (one doorbell); the frames on the bus, and their order, are the Python period's."""
+    from mwov_hil.protocol import GROUND_TRUTH_POSE_ID, WHEEL_FEEDBACK_IDS
+
+    got = {}
+    for compiled in (False, True):
+        base = tempfile.mkdtemp(prefix="emc-")
+        eb = can.Bus(interface="loopback", channel="t", base_dir=base)
+        hb = can.Bus(interface="loopback", channel="t", base_dir=base, backlog=1000)
+        try:
+            emu = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig(compiled_period=compiled))
+            hb.send(can.Message(arbitration_id=HOST_COMMAND_ID, is_extended_id=False,
+                                data=encode_host_command(HostCommand(Command.ENABLE, 0xF, 0))))
+            emu.drain(1.0)
+            hb.recv_batch(0.0)
+            sends: list[list[int]] = []
+            real = emu._send_classic
+            emu._send_classic = lambda frames: (sends.append([i for i, _ in frames]), real(frames))
+            for periods in (3, 4, 2, 1, 12, 1):  # steps 3, 7, 9, 10, 22, 23: truth at 10 and 20
+                emu._step_and_answer(periods, None)
+            got[compiled] = ([(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)], sends)
+        finally:
+            eb.shutdown()
+            hb.shutdown()
+            shutil.rmtree(base, ignore_errors=True)
+    assert got[True][0] == got[False][0]
+    fb = list(WHEEL_FEEDBACK_IDS)
+    truth = [i for i, _ in got[True][0]].count(GROUND_TRUTH_POSE_ID)
+    assert truth == 2
+    assert got[True][1] == [fb, fb, fb, [GROUND_TRUTH_POSE_ID] + fb, [GROUND_TRUTH_POSE_ID] + fb, fb]
+    assert len(got[False][1]) == 6  # (the Python period: the truth frames went alone, through bus.send)
