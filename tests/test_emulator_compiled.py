@@ -203,7 +203,8 @@ def test_a_truth_frame_due_goes_out_with_the_feedback_in_one_send():
             hb.recv_batch(0.0)
             sends: list[list[int]] = []
             real = emu._send_classic
-            emu._send_classic = lambda frames: (sends.append([i for i, _ in frames]), real(frames))
+            emu._send_classic = lambda frames, sends=sends, real=real: (sends.append([i for i, _ in frames]),
+                                                                        real(frames))
             for periods in (3, 4, 2, 1, 12, 1):  # steps 3, 7, 9, 10, 22, 23: truth at 10 and 20
                 emu._step_and_answer(periods, None)
             got[compiled] = ([(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)], sends)
