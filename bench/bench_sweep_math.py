@@ -137,7 +137,7 @@ def chunk_overhead(samples: int, duration: float, chunk: int, math_: str) -> dic
 
     with tempfile.TemporaryDirectory() as td:
         spec = load_spec(spec_file(Path(td), samples, duration, chunk))
-        fast = math_ == "fast"
+        fast = math_ in ("fast", "fast1")  # fast1: the one-member fast engine (a chunk member_major does not take)
         cls = BATCH_CONTROLLERS[CTL]
         kernel = cls.kernel
         t: dict[str, float] = {}
@@ -157,24 +157,35 @@ def chunk_overhead(samples: int, duration: float, chunk: int, math_: str) -> dic
         eng = compiled.engine_for(kernel, fast)
         out = compiled.np.zeros((chunk, compiled.NOUT))
         z = compiled.np.zeros((0, compiled.TRACE_COLS))
+        mm = None
+        if math_ == "fast":  # the engine simulate_batch runs for `--math fast` (member-major where it applies)
+            from mwov_hil.sim.batch import member_major as mm
+
+            if not mm.supports(kernel, P, pk["e"]):
+                mm = None
         c = time.process_time()
-        eng(
-            compiled.np.ascontiguousarray(P),
-            compiled.np.ascontiguousarray(S0.copy()),
-            pk["e"],
-            pk["times"],
-            pk["shapes"],
-            pk["mt"],
-            pk["gn"],
-            pk["tables"],
-            pk["dt"],
-            pk["sub"],
-            compiled.SETTLE_S,
-            compiled.DIVERGE_M,
-            out,
-            z,
-            z,
-        )
+        if mm is not None:
+            mm.engine()(compiled.np.ascontiguousarray(P), compiled.np.ascontiguousarray(S0.copy()), pk["e"],
+                        pk["times"], pk["shapes"], pk["mt"], pk["gn"], pk["tables"], pk["dt"], pk["sub"],
+                        compiled.SETTLE_S, compiled.DIVERGE_M, out, mm.shared_reference(pk["e"]))
+        else:
+            eng(
+                compiled.np.ascontiguousarray(P),
+                compiled.np.ascontiguousarray(S0.copy()),
+                pk["e"],
+                pk["times"],
+                pk["shapes"],
+                pk["mt"],
+                pk["gn"],
+                pk["tables"],
+                pk["dt"],
+                pk["sub"],
+                compiled.SETTLE_S,
+                compiled.DIVERGE_M,
+                out,
+                z,
+                z,
+            )
         t["kernel"] = time.process_time() - c
         c = time.process_time()
         ms = [compiled.metrics_from(o, cls.has_nn) for o in out]
@@ -279,7 +290,7 @@ def extras(a: argparse.Namespace, variants: Sequence[tuple[str, str | None, str 
     """The per-chunk overhead and the fixed cost of a command, part by part."""
     cd = sizes[min(1, len(sizes) - 1)][1]
     print(f"\nPer-chunk overhead: one chunk of {a.chunk} runs of {cd:g} s in one process (CPU s):")
-    for m in ("exact", "fast"):
+    for m in ("exact", "fast1", "fast"):  # fast1: the one-member fast engine; fast: what --math fast runs
         t = chunk_overhead(a.chunk, cd, a.chunk, m)
         over = sum(v for k, v in t.items() if k != "kernel")
         parts = ", ".join(f"{k} {v:.3f}" for k, v in t.items())
@@ -331,6 +342,8 @@ def main() -> None:
                     help="only these rows of the table (of 200 1000 10000), e.g. --rows 1000")
     ap.add_argument("--maths", nargs="+", default=("exact", "fast"), choices=("exact", "fast"),
                     help="the new tree's arithmetics to time (default both)")
+    ap.add_argument("--no-old-fast", dest="old_fast", action="store_false",
+                    help="without the old tree's --math fast column (a tree from before --math fast has none)")
     ap.add_argument("--no-extras", action="store_true", help="the table only (no per-chunk overhead, no fixed cost)")
     ap.add_argument("--extras-only", action="store_true",
                     help="the per-chunk overhead and the fixed cost only (no table, no tolerance; ~2 min)")
@@ -349,7 +362,8 @@ def main() -> None:
         f"load before: {load()}"
     )
     variants = ([("older", None, a.older_python)] if a.older_python else []) + (
-        [("old exact", None, a.old_python)] if a.old_python else []) + [
+        [("old exact", None, a.old_python)] if a.old_python else []) + (
+        [("old fast", "fast", a.old_python)] if a.old_python and "fast" in a.maths and a.old_fast else []) + [
         (m, m, None) for m in ("exact", "fast") if m in a.maths
     ]
     if a.extras_only:
@@ -386,7 +400,9 @@ def main() -> None:
             "the command and its workers):"
         )
         head = f"{'runs':>7s} {'run s':>6s} " + " ".join(f"{name:>22s}" for name, _, _ in variants)
-        print(head + f" {'fast/exact':>10s}" + (f" {'exact/old':>10s}" if a.old_python else ""))
+        old_fast = any(name == "old fast" for name, _, _ in variants)
+        print(head + f" {'fast/exact':>10s}" + (f" {'exact/old':>10s}" if a.old_python else "")
+              + (f" {'fast/old f':>10s}" if old_fast else ""))
         for n, d in sizes:
             cells, rates = [], {}
             for name, _, _ in variants:
@@ -398,6 +414,8 @@ def main() -> None:
             line = f"{n:7d} {d:6g} " + " ".join(f"{x:>22s}" for x in cells) + f" {ratio:10.2f}"
             if a.old_python and "exact" in a.maths:
                 line += f" {rates['exact'] / rates['old exact']:10.2f}"
+            if old_fast:
+                line += f" {rates['fast'] / rates['old fast']:10.2f}"
             print(line)
         print("  (targets, 1,000 runs of 30 s, whole command: exact >= 3,000/min, fast >= 6,000/min)")
         print(f"\nWhere the wall goes (median round): CPU of the command and its workers per simulated member-step, "

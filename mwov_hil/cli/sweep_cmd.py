@@ -95,6 +95,14 @@ def run(args: argparse.Namespace) -> int:
         st = run_sweep(spec, out, engine=args.engine, workers=args.workers, address=args.address,
                        backend=args.backend, restart=False, progress=progress, math=args.math)
         bar.close()
+        if args.math == "fast":
+            from mwov_hil.sim.batch.member_major import CONTROLLERS as MEMBER_MAJOR
+
+            others = sorted({c.name for c in spec.controllers} - set(MEMBER_MAJOR))
+            if others:
+                print(f"note: --math fast runs {', '.join(MEMBER_MAJOR)} member-major (the runs in the vector lanes); "
+                      f"{', '.join(others)} run(s) one at a time, with the same fast arithmetic (docs/sweeps.md)",
+                      file=sys.stderr)
         if args.math == "fast" and st.maths.get("exact"):
             print(f"note: {st.maths['exact']} run(s) ran with --math exact: the fast arithmetic needs the compiled "
                   "backend (numba: pip install -e '.[sweep]', and not --backend numpy)", file=sys.stderr)

@@ -21,8 +21,9 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Callable, Sequence
 
 #: a task: (family, controller name or "") — family "engine" (`sim`/sweeps, --math exact), "engine-fast"
-#: (--math fast), "stack" (the HIL loop's whole compiled control step), "cycle" (its compiled inner controller
-#: alone: MWOV_HIL_CONTROL=inner), "plant" (the emulator's RK4)
+#: (--math fast, one member at a time), "engine-mm" (--math fast, members in the vector lanes: robust NNASMC's,
+#: sim/batch/member_major.py), "stack" (the HIL loop's whole compiled control step), "cycle" (its compiled
+#: inner controller alone: MWOV_HIL_CONTROL=inner), "plant" (the emulator's RK4)
 Task = tuple[str, str]
 
 
@@ -39,6 +40,8 @@ def tasks() -> list[Task]:
         if BATCH_CONTROLLERS[name].kernel is None:
             continue
         out += [("engine", name), ("engine-fast", name)]
+        if name == "nnasmc-robust":
+            out.append(("engine-mm", name))
         if available(name):
             out += [("stack", name), ("cycle", name)]
     out.append(("plant", ""))
@@ -51,10 +54,21 @@ def compile_one(task: Task) -> None:
 
     family, name = task
     sc = dataclasses.replace(load_scenario("case1"), duration_s=0.05)
-    if family in ("engine", "engine-fast"):
+    if family == "engine":
         from mwov_hil.sim.batch import simulate_batch
 
-        simulate_batch([sc], name, backend="compiled", math="fast" if family == "engine-fast" else "exact")
+        simulate_batch([sc], name, backend="compiled", math="exact")
+    elif family in ("engine-fast", "engine-mm"):
+        from mwov_hil.control.batch import BATCH_CONTROLLERS
+        from mwov_hil.scenarios.build import build_stack
+        from mwov_hil.sim.batch.compiled import run_compiled
+        from mwov_hil.sim.batch.member_major import run_member_major
+
+        cls, stacks = BATCH_CONTROLLERS[name], [build_stack(sc, name)]
+        if family == "engine-fast":  # the one-member fast engine (a chunk the member-major one does not take)
+            run_compiled([sc], stacks, cls.kernel, cls.has_nn, fast=True)
+        elif run_member_major([sc], stacks, cls.kernel, cls.has_nn) is None:
+            raise ValueError(f"the member-major engine does not take {name!r} on {sc.name}")
     elif family in ("stack", "cycle"):
         from mwov_hil.control.compiled import compile_stack
         from mwov_hil.scenarios.build import build_stack

@@ -22,6 +22,7 @@ from mwov_hil.control.stack import ControlStack
 from mwov_hil.scenarios.build import build_stack
 from mwov_hil.scenarios.scenario import Scenario
 from mwov_hil.sim.batch.compiled import run_compiled
+from mwov_hil.sim.batch.member_major import run_member_major
 from mwov_hil.sim.batch.metrics import BatchMetrics
 from mwov_hil.sim.batch.plant import BatchPlant
 from mwov_hil.sim.batch.sensing import BatchSensors
@@ -117,8 +118,12 @@ def simulate_batch(
         if which == "compiled":
             kernel = BATCH_CONTROLLERS[controller].kernel
             try:
-                res, _ = run_compiled([scenarios[j] for j in g], [stacks[j] for j in g], kernel,
-                                      BATCH_CONTROLLERS[controller].has_nn, fast=fast)
+                if fast:  # members in the vector lanes where that engine applies (member_major.py)
+                    res = run_member_major([scenarios[j] for j in g], [stacks[j] for j in g], kernel,
+                                           BATCH_CONTROLLERS[controller].has_nn)
+                if res is None:
+                    res, _ = run_compiled([scenarios[j] for j in g], [stacks[j] for j in g], kernel,
+                                          BATCH_CONTROLLERS[controller].has_nn, fast=fast)
             except KernelUnavailable:
                 if backend == "compiled":
                     raise
