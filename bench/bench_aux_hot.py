@@ -10,7 +10,8 @@
   over the run divided by its cycles, i.e. cores x 1000. This is the "log writer" column of bench_bus.py
   without the controller and the emulator.
 - emulator: one real-time period of the plant emulator in process on a loopback bus: the drain of the
-  host's torque command, the watchdog tick, the plant step and the four feedback frames sent (thread CPU).
+  host's torque command, the watchdog tick, the plant step and the four feedback frames sent (thread CPU), as the
+  real-time loop runs it (`PlantEmulator._period` where the checkout has it).
 
 Run: python bench/bench_aux_hot.py [--cycles 5000] [--rounds 3] [--seconds 10]
          [--baseline-python OTHER/.venv/bin/python]
@@ -159,16 +160,20 @@ def emulator_us(cycles: int) -> float:
         c = RollingCounter()
         clock = time.thread_time_ns
         per = []
+        period = getattr(emu, "_period", None)  # the real-time loop's period (a checkout that has it)
         for k in range(cycles):
             host.send(can.Message(arbitration_id=WHEEL_TORQUE_CMD_ID, is_extended_id=False,
                                   data=encode_torque_command(TorqueCommand((0.1, 0.2, -0.1, 0.05), c.next()))))
             now = time.perf_counter()
             emu._now = now
             t0 = clock()
-            emu.drain(now)
-            emu.devices.tick(now, k)
-            emu.advance(1)
-            emu.send_feedback(None)
+            if period is not None:
+                period(k, now)
+            else:
+                emu.drain(now)
+                emu.devices.tick(now, k)
+                emu.advance(1)
+                emu.send_feedback(None)
             per.append((clock() - t0) / 1e3)
             host.recv_batch(0.0)
         assert emu.devices.rx_rejected == 0 and emu.steps == cycles
@@ -238,6 +243,26 @@ class _EmuRig:
             raise SystemExit(f"emulator rejected {emu.devices.rx_rejected} commands")
         return {n: v / cycles / 1e3 for n, v in zip(self.STAGES, sums)}
 
+    def loop_block(self, cycles: int) -> float:
+        """Mean thread CPU (us) of `cycles` periods as the real-time loop runs them (`_period`)."""
+        from mwov_hil.protocol import WHEEL_TORQUE_CMD_ID, TorqueCommand, encode_torque_command
+
+        emu, host, clock = self.emu, self.host, time.thread_time_ns
+        total = 0
+        for _ in range(cycles):
+            host.send_classic(WHEEL_TORQUE_CMD_ID,
+                              encode_torque_command(TorqueCommand((0.1, 0.2, -0.1, 0.05), self.counter.next())))
+            now = time.perf_counter()
+            emu._now = now
+            t0 = clock()
+            emu._period(self.k, now)
+            total += clock() - t0
+            self.k += 1
+            host.recv_frames(0.0)
+        if emu.devices.rx_rejected:
+            raise SystemExit(f"emulator rejected {emu.devices.rx_rejected} commands")
+        return total / cycles / 1e3
+
     def close(self) -> None:
         import shutil
 
@@ -247,8 +272,10 @@ class _EmuRig:
 
 
 def emulator_ab(cycles: int, rounds: int) -> None:
-    """The Python and the compiled emulator period in one process, blocks alternating (P C P C ...), stage by stage:
-    medians of the rounds (a warm-up block each first)."""
+    """The Python and the compiled emulator period in one process, blocks alternating (P C P C ...): stage by stage
+    (drain, tick, advance, send_feedback called one by one, and their sum), then the period as the real-time loop
+    runs it (`_period`: the compiled one is one call for a period whose one frame is a torque command); medians of
+    the rounds (a warm-up block each first)."""
     rigs = {"python": _EmuRig(False), "compiled": _EmuRig(True)}
     try:
         for r in rigs.values():
@@ -259,6 +286,7 @@ def emulator_ab(cycles: int, rounds: int) -> None:
         for _ in range(rounds):
             for n, r in rigs.items():
                 got[n].append(r.block(cycles))
+                got[n][-1]["loop"] = r.loop_block(cycles)
         with open("/proc/loadavg") as f:
             load = f.read().split()[0]
     finally:
@@ -267,8 +295,11 @@ def emulator_ab(cycles: int, rounds: int) -> None:
     print(f"the emulator's period hot, us of thread CPU per period (median of {rounds} alternating blocks of {cycles}; "
           f"load {load0} at the start, {load} at the end)")
     print(f"{'':12s}{'python':>10s}{'compiled':>10s}{'c/p':>8s}")
-    for st in _EmuRig.STAGES + ("period",):
-        med = {n: statistics.median(sum(x.values()) if st == "period" else x[st] for x in v) for n, v in got.items()}
+    def row(x: dict[str, float], st: str) -> float:
+        return sum(x[y] for y in _EmuRig.STAGES) if st == "sum" else x["loop" if st == "loop period" else st]
+
+    for st in _EmuRig.STAGES + ("sum", "loop period"):
+        med = {n: statistics.median(row(x, st) for x in v) for n, v in got.items()}
         print(f"{st:12s}{med['python']:10.2f}{med['compiled']:10.2f}{med['compiled'] / med['python']:8.2f}")
 
 

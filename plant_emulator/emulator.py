@@ -39,6 +39,7 @@ from mwov_hil.model.plant_compiled import make_plant
 from mwov_hil.protocol import (
     GROUND_TRUTH_POSE_ID,
     PROTOCOL_VERSION,
+    WHEEL_TORQUE_CMD_ID,
     GroundTruthPose,
     RollingCounter,
     encode_ground_truth_pose,
@@ -160,6 +161,8 @@ class PlantEmulator:
             self.on_event("compiling the plant emulator's period kernels once (a few s of one core; cached, later runs "
                           "start at once)")
         self._compiled = want and bool(use())  # type: ignore[misc]
+        # the real-time period in one compiled call (`_period`): on a bus with recv_frames and send_classic_batch
+        self._fused = self._compiled and self._recv_frames is not None and self._send_classic is not None
         self.devices.lockstep_mode = self.cfg.lockstep
         self._now = 0.0  # wall time of the current tick (for delayed frames)
         self._loop: RateLoop | None = None  # real time, sync-driven twins: the deadlines (see _catch_up)
@@ -221,9 +224,12 @@ class PlantEmulator:
         """`drain` on the loopback bus: its plain classic data frames come as (stamp ns, CAN ID, data), with no
         Message built, and go to the drivers' `handle_frame`; every other frame is a Message, through `handle`.
         (A plain classic data frame is none of the frames `handle` counts as other frames.)"""
+        return self._take_frames(self._recv_frames(timeout), now)  # type: ignore[misc]
+
+    def _take_frames(self, items: list, now: float) -> int:
         n = 0
         devices = self.devices
-        for item in self._recv_frames(timeout):  # type: ignore[misc]
+        for item in items:
             self.frames_rx += 1
             if not self._no_faults and self.faults.rx_lost(self.t_s):
                 continue
@@ -253,6 +259,23 @@ class PlantEmulator:
             return
         for cid, d in frames:
             self._send(cid, d)
+
+    def _send_frames(self, frames: list[tuple[int, bytes]]) -> None:
+        """The compiled period's feedback frames: in one `send_classic_batch` when no batch is being held, else into
+        it (`_send_many`); a failed send as `_flush` handles one."""
+        send = self._send_classic
+        if send is not None and self._outbox is None:
+            try:
+                send(frames)
+                self.frames_sent += len(frames)
+            except (can.CanError, OSError):
+                self._send_held(frames, classic_tried=True)  # type: ignore[arg-type]
+            return
+        self._hold()
+        try:
+            self._send_many(frames)
+        finally:
+            self._flush()
 
     def _put(self, can_id: int, data: bytes, sideband: bool = False) -> None:
         fd, brs = (False, False) if sideband else self.devices.frame_flags(can_id)
@@ -323,20 +346,7 @@ class PlantEmulator:
     def send_feedback(self, glitch: dict[int, float] | None = None) -> None:
         st = self.plant.state
         if self._compiled and not glitch:
-            frames = self.devices.feedback_compiled(st)  # type: ignore[attr-defined]
-            send = self._send_classic
-            if send is not None and self._outbox is None:
-                try:
-                    send(frames)
-                    self.frames_sent += len(frames)
-                except (can.CanError, OSError):
-                    self._send_held(frames, classic_tried=True)
-                return
-            self._hold()
-            try:
-                self._send_many(frames)
-            finally:
-                self._flush()
+            self._send_frames(self.devices.feedback_compiled(st))  # type: ignore[attr-defined]
             return
         self._hold()
         try:
@@ -502,30 +512,72 @@ class PlantEmulator:
             self._now = now
             if duration_s is not None and now - t0 > duration_s:
                 break
-            if sync:
-                self._drain_sync(now)
-            else:
-                self.drain(now)
-            dev.tick(now, k)
-            glitch = None
-            if not self._no_faults:
-                glitch = self.inject_timed_faults() if dev.running else None
-                for cid, d in self.faults.due(now):  # delayed frames (also heartbeats before the first enable)
-                    self._put(cid, d)
-            # integrate the wall-clock time that passed (a sync-driven twin may have caught up already)
-            periods = 0
-            if k > self._last_k:
-                periods = k - self._last_k if self._last_k >= 0 else 1
-                self._last_k = k
-            if sync:
-                if periods:
-                    self.advance(periods)
-                self._glitch = glitch or self._glitch  # goes out with the answer to the next SYNC
-            else:
-                self._step_and_answer(periods, glitch)
+            self._period(k, now)
             if k >= next_status:  # not `k % n == 0`: after an overrun k jumps and would skip heartbeats
                 dev.send_status()
                 next_status = (k // status_every + 1) * status_every
+
+    def _period(self, k: int, now: float) -> None:
+        """One real-time period (`k` the loop's period, `now` its clock; `_now` set): every frame that arrived, the
+        drivers' watchdogs and timed faults, the plant over the periods that passed, the feedback.
+
+        With the compiled period on the loopback bus, a period whose one frame is a torque command (nearly every
+        period) is one compiled call (`NativeDevices.period_compiled`): the same checks, counts, step and frames."""
+        dev = self.devices
+        sync = dev.sync_driven
+        periods = 0
+        if k > self._last_k:
+            periods = k - self._last_k if self._last_k >= 0 else 1
+        if self._fused and periods == 1 and dev.running:
+            items = self._recv_frames(0.0)  # type: ignore[misc]  # (drain's receive)
+            if len(items) == 1 and type(items[0]) is tuple and items[0][1] == WHEEL_TORQUE_CMD_ID:
+                self.frames_rx += 1
+                self._last_k = k
+                got = dev.period_compiled(self.plant, self.dt, items[0][2], now)  # type: ignore[attr-defined]
+                if got is not None:
+                    self._answer_stepped(*got)
+                    return
+                dev.tick(now, k)  # (rejected and counted: the period goes on as below, its drain done)
+                self._step_and_answer(1, None)
+                return
+            self._take_frames(items, now)
+        elif sync:
+            self._drain_sync(now)
+        else:
+            self.drain(now)
+        dev.tick(now, k)
+        glitch = None
+        if not self._no_faults:
+            glitch = self.inject_timed_faults() if dev.running else None
+            for cid, d in self.faults.due(now):  # delayed frames (also heartbeats before the first enable)
+                self._put(cid, d)
+        # integrate the wall-clock time that passed (a sync-driven twin may have caught up already)
+        if k > self._last_k:
+            periods = k - self._last_k if self._last_k >= 0 else 1
+            self._last_k = k
+        else:
+            periods = 0
+        if sync:
+            if periods:
+                self.advance(periods)
+            self._glitch = glitch or self._glitch  # goes out with the answer to the next SYNC
+        else:
+            self._step_and_answer(periods, glitch)
+
+    def _answer_stepped(self, zero: bool, frames: list[tuple[int, bytes]]) -> None:
+        """After a compiled period that stepped the plant one period: what `advance(1)` does after the step (the
+        zero-torque clock, the step count, a ground-truth frame due) and the feedback `frames` sent, with the
+        truth frame in the same send."""
+        self._zero_clock(zero)
+        truth = self.cfg.truth_id is not None and (self.steps + 1) % self.cfg.truth_every == 0
+        if truth:
+            self._hold()
+        try:
+            self._stepped()
+            self._send_frames(frames)
+        finally:
+            if truth:
+                self._flush()
 
     def _drain_sync(self, now: float) -> None:
         clock = time.perf_counter

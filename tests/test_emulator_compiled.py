@@ -99,7 +99,9 @@ def _stream(seed: int, n: int) -> list[tuple[float, int, list[can.Message]]]:
     return out
 
 
-def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]]) -> tuple:
+def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], loop: bool = False) -> tuple:
+    """`loop`: each period as the real-time loop runs it (`_period`: with the compiled period on the loopback bus,
+    one compiled call for a period whose one frame is a torque command); else drain, tick, step and answer."""
     base = tempfile.mkdtemp(prefix="emc-")
     eb = can.Bus(interface="loopback", channel="c", base_dir=base)
     hb = can.Bus(interface="loopback", channel="c", base_dir=base, backlog=4000)
@@ -110,19 +112,30 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]]) -> 
                             on_event=events.append)
         assert emu._compiled is compiled  # (both paths really run)
         hb.recv_batch(0.0)
-        now, per = 1.0, []
+        assert emu._fused is compiled
+        fused = []
+        if compiled:
+            real = emu.devices.period_compiled
+            emu.devices.period_compiled = lambda *a: (fused.append(1), real(*a))[1]
+        now, per, kk = 1.0, [], 0
         for k, (dt, periods, frames) in enumerate(stream):
             now += dt
             emu._now = now
             for m in frames:
                 hb.send(m)
-            done = emu.drain(now)
-            emu.devices.tick(now, k)
-            emu._step_and_answer(periods, None)  # (the loops' advance + send_feedback)
+            if loop:
+                kk += periods
+                done = emu._period(kk, now)
+            else:
+                done = emu.drain(now)
+                emu.devices.tick(now, k)
+                emu._step_and_answer(periods, None)  # (the loops' advance + send_feedback)
             if k % 50 == 0:
                 emu.devices.send_status()
             per.append((done, [(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)], list(emu.plant.state),
                         emu.plant.t, emu.plant.applied, emu.zero_since))
+        if compiled and loop:
+            assert len(fused) > len(stream) // 2  # (most periods really are one compiled call)
         d = emu.devices
         clamp = ({k: v - clamp0[0].get(k, 0) for k, v in DEFAULT_CLAMP_STATS.clamped.items()},
                  {k: v - clamp0[1].get(k, 0) for k, v in DEFAULT_CLAMP_STATS.non_finite.items()})
@@ -137,10 +150,10 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]]) -> 
         shutil.rmtree(base, ignore_errors=True)
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(seed):
+@pytest.mark.parametrize("seed,loop", [(1, False), (2, False), (3, True), (4, True)])
+def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(seed, loop):
     stream = _stream(seed, 1500)
-    py, jit = _run(False, stream), _run(True, stream)
+    py, jit = _run(False, stream, loop), _run(True, stream, loop)
     for k, (a, b) in enumerate(zip(py[0], jit[0])):
         assert a == b, k  # the answers, plant state, time, applied torque, zero-torque clock of every period
     assert py[1:] == jit[1:]

@@ -153,9 +153,12 @@ class CompiledPlant(Plant):
         """`step(u, dt)` with u and the saturation computed by a compiled `kernel(c, s, ua, env, n, h, limit, *args)`
         that fills ua as `saturate` does and then calls `rk4(c, s, ua, env, n, h)` (the plant emulator's drivers'
         torques and this step in one call, plant_emulator/devices/native_compiled.py); returns what kernel
-        returns. Only without state-dependent friction (`compiled_step`)."""
+        returns. A negative integer from it: it stepped nothing, and the plant stays as it was. Only without
+        state-dependent friction (`compiled_step`)."""
         n, h, t = self._stage(dt)
         r = kernel(self._c, self._s, self._ua, self._env_buf, n, h, self._lim_f, *args)
+        if r < 0:
+            return r
         self.applied = self._ua.tolist()
         self.state = self._s.tolist()
         self.t = t

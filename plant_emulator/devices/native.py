@@ -55,6 +55,7 @@ from plant_emulator.devices.native_compiled import (
     RX_WRONG_DLC,
     STATE,
     feedback_encode,
+    period_native,
     period_step,
     torque_rx,
 )
@@ -67,6 +68,7 @@ _STATUS = tuple(FeedbackStatus(i) for i in range((_ENABLED | _FAULT | _LIMITED |
 
 
 _STATES = tuple(DriverState)  # by value 0, 1, 2
+_EN, _FL = int(DriverState.ENABLED), int(DriverState.FAULT)
 _FAULTS = tuple(DriverFault(i) for i in range(int(sum(DriverFault)) + 1))
 
 
@@ -167,24 +169,26 @@ class NativeDriver:
 
     def applied_torque(self, limit_nm: float) -> float:
         """Torque the driver produces: zero unless enabled; clamped to the driver limit."""
-        if self.state != DriverState.ENABLED:
-            self.limited = False
+        row = self._row  # (the array row itself: four property reads and writes cost ~1 us a wheel)
+        if row[STATE] != _EN:
+            row[LIMITED] = 0
             return 0.0
-        t = self.torque_cmd_nm
-        self.limited = abs(t) > limit_nm
+        t = float(self._cmd[self._i])
+        row[LIMITED] = 1 if abs(t) > limit_nm else 0
         return max(-limit_nm, min(limit_nm, t))
 
     def feedback_status(self) -> FeedbackStatus:
         # Plain int arithmetic and a table: enum.Flag's | and & cost ~1-3 us each, and this runs for four
         # wheels every period (it was 13 us a call under load, 1.1 us now).
+        state, faults, limited, _ = self._row.tolist()
         st = 0
-        if self.state == DriverState.ENABLED:
+        if state == _EN:
             st = _ENABLED
-        elif self.state == DriverState.FAULT:
+        elif state == _FL:
             st = _FAULT
-        if self.limited:
+        if limited:
             st |= _LIMITED
-        if int(self.faults) & _DRV_TIMEOUT:
+        if faults & _DRV_TIMEOUT:
             st |= _TIMEOUT
         return _STATUS[st]
 
@@ -247,9 +251,10 @@ class NativeDevices(DeviceSet):
             self._rejected()
             return False
         if isinstance(m, TorqueCommand):
-            for d in self.drivers:
-                if d.state == DriverState.ENABLED:
-                    d.torque_cmd_nm = m.torques_nm[d.node - 1]
+            ints, cmd, t = self._ints, self._cmd, m.torques_nm
+            for i, d in enumerate(self.drivers):
+                if ints[i, STATE] == _EN:
+                    cmd[i] = t[d.node - 1]
             self.last_cmd_wall = now
             return True
         if isinstance(m, HostCommand):
@@ -276,7 +281,11 @@ class NativeDevices(DeviceSet):
 
     def _torque_compiled(self, k: _Compiled, data: bytes, now: float) -> bool:
         """`handle_frame` of a WheelTorqueCmd frame by the compiled checks (the decoder's counts, the same order)."""
-        r = torque_rx(data, k.cmd_dlc, k.cmd_id_state, k.tbl, k.e2e, k.tp, k.cmd_scale, self._ints, k.nodes, self._cmd)
+        return self._counted(k, torque_rx(data, k.cmd_dlc, k.cmd_id_state, k.tbl, k.e2e, k.tp, k.cmd_scale, self._ints,
+                                          k.nodes, self._cmd), now)
+
+    def _counted(self, k: _Compiled, r: int, now: float) -> bool:
+        """The decoder's counts and the watchdog's clock for a torque frame the kernels checked (`r`: RX_*)."""
         c = self.decoder.counters
         c.received += 1
         if r == RX_OK:
@@ -353,6 +362,29 @@ class NativeDevices(DeviceSet):
         assert k is not None
         return bool(plant.step_with(period_step, dt, self._ints, self._cmd, k.sign, k.drv_lim))
 
+    def period_compiled(self, plant: Any, dt: float, data: bytes, now: float,
+                        ) -> tuple[bool, list[tuple[int, bytes]]] | None:
+        """A real-time period whose one frame is this torque command, in one compiled call: `handle_frame`, then (the
+        watchdog cannot trip: the command is at `now`) `step_compiled` and `feedback_compiled`. Returns (the four
+        torques are zero, the feedback frames); None when the checks rejected the frame (counted as `handle_frame`
+        counts it; nothing stepped, nothing encoded)."""
+        k = self.compiled
+        assert k is not None
+        r = plant.step_with(period_native, dt, data, k.ki, k.kf, k.tbl, k.e2e, self._ints, self._cmd, k.sign,
+                            self._fbc, k.out, k.res)
+        if r < 0:
+            self._counted(k, -r, now)
+            return None
+        self._counted(k, RX_OK, now)
+        if r & 2:  # (nothing encoded, no counter moved)
+            st = plant.state
+            return bool(r & 1), self.feedback_frames(st[0:4], st[4:8])
+        if r & 4:
+            k.count_clamps()
+        b = k.out.tobytes()
+        ids = self._fb_ids
+        return bool(r & 1), [(ids[0], b[0:7]), (ids[1], b[7:14]), (ids[2], b[14:21]), (ids[3], b[21:28])]
+
     def feedback_compiled(self, state: Sequence[float]) -> list[tuple[int, bytes]]:
         """`feedback_frames(state[0:4], state[4:8])` by one compiled call (the same bytes and counts)."""
         k = self.compiled
@@ -401,6 +433,8 @@ class _Compiled:
     cmd_scale: float
     cmd_dlc: int
     cmd_id_state: int
+    ki: np.ndarray
+    kf: np.ndarray
 
     def __init__(self) -> None:
         self.tbl = np.array(CRC8_TABLE, np.int64)
@@ -440,6 +474,8 @@ class _Compiled:
         k.cmd_scale = float(sigs[0].scale)
         k.cmd_dlc = fl.dlc
         k.cmd_id_state = _id_state(WHEEL_TORQUE_CMD_ID)
+        k.ki = np.array([k.cmd_dlc, k.cmd_id_state, *k.tp, *k.nodes, *k.pi, *k.fb_id_state], np.int64)
+        k.kf = np.array([k.cmd_scale, k.drv_lim, *k.pf])
         k._load()
         return k
 
@@ -452,6 +488,9 @@ class _Compiled:
                         np.zeros(28, np.uint8), np.zeros(RES_SIZE, np.int64))
         torque_rx(bytes(8), self.cmd_dlc, self.cmd_id_state, self.tbl, np.array([-1, -1, 0], np.int64), self.tp,
                   self.cmd_scale, ints, self.nodes, cmd)
+        period_native(c, np.zeros(11), np.zeros(4), np.zeros(9), 0, 1e-3, 1.0, bytes(8), self.ki, self.kf, self.tbl,
+                      np.array([-1, -1, 0], np.int64), ints, cmd, self.sign, np.zeros(4, np.int64),
+                      np.zeros(28, np.uint8), np.zeros(RES_SIZE, np.int64))
 
     def count_clamps(self) -> None:
         """The kernel's clamp and NaN counts into ClampStats, as the feedback encoder counts them."""

@@ -11,7 +11,8 @@ views of them), so these kernels read and write it in place, with no per-driver 
   28-byte buffer, with the clamp and NaN counts handed back for `ClampStats`;
 - `torque_rx`: what `FrameDecoder.decode` and `NativeDevices.handle_frame` do with a WheelTorqueCmd frame:
   length, CRC, then the rolling counter (protocol/e2e.py: stale, out of order, re-sync, skipped), then the
-  torques of the enabled drivers; a result code per frame, the same counts as the decoder's.
+  torques of the enabled drivers; a result code per frame, the same counts as the decoder's;
+- `period_native`: the three in one call, for the real-time period whose one frame is a torque command.
 
 Rounding is Python's `round` (half to even): `np.rint` is that for every float the int64 holds; an angle of
 2**62 counts or more (never a real wheel) is handed back to the Python encoder. The kernels are compiled once
@@ -184,11 +185,28 @@ def torque_rx(data: bytes, dlc: int, id_state: int, tbl: np.ndarray, e2e: np.nda
     return RX_OK
 
 
+@_njit
+def period_native(c: np.ndarray, s: np.ndarray, ua: np.ndarray, env: np.ndarray, n: int, h: float, plant_lim: float,
+                  data: bytes, ki: np.ndarray, kf: np.ndarray, tbl: np.ndarray, e2e: np.ndarray, drv: np.ndarray,
+                  cmd: np.ndarray, sign: np.ndarray, counters: np.ndarray, out: np.ndarray, res: np.ndarray) -> int:
+    """`torque_rx`, `period_step` and `feedback_encode` in one call: the real-time period whose one frame is a torque
+    command (nearly every period). ki = (DLC, CRC state of the command's ID, tp (7), nodes (4), pi (9), the feedback
+    IDs' CRC states (4)); kf = (torque LSB, driver limit, pf (4)). Returns -RX_* for a frame the checks reject
+    (nothing stepped, nothing encoded); else bit 0: the four torques are zero, bit 1: an angle for the Python
+    encoder (nothing encoded), bit 2: clamp or NaN counts in res."""
+    rx = torque_rx(data, ki[0], ki[1], tbl, e2e, ki[2:9], kf[0], drv, ki[9:13], cmd)
+    if rx != RX_OK:
+        return -rx
+    zero = period_step(c, s, ua, env, n, h, plant_lim, drv, cmd, sign, kf[1])
+    return zero | (feedback_encode(s, drv, counters, sign, kf[2:6], ki[13:22], ki[22:26], tbl, out, res) << 1)
+
+
 def warm() -> bool:
     """Are the kernels in numba's on-disk cache (no compile to pay)? True without numba."""
     if not HAVE_COMPILED:
         return True
     try:
-        return all(os.path.exists(k._cache._cache_file._index_path) for k in (period_step, feedback_encode, torque_rx))
+        return all(os.path.exists(k._cache._cache_file._index_path) for k in (period_step, feedback_encode, torque_rx,
+                                                                            period_native))
     except AttributeError:  # (numba's cache layout is not public API: assume a compile)
         return False
