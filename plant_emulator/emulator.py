@@ -608,26 +608,37 @@ class PlantEmulator:
             if msg is None:
                 continue
             self.frames_rx += 1
-            now = clock()
-            done = self.handle(msg, now)
-            started = dev.running and not was_running
-            if done:
-                if self._compiled:  # (the native twin: one period per command set, an answer while running)
-                    if dev.running:
-                        self._step_and_answer(1, None)
-                else:
-                    if dev.running and dev.lockstep_step():
-                        self.advance(1)
-                    if dev.running or dev.sync_driven:
-                        self.send_feedback()
-            elif started:
-                # the state at t = 0, for the controller's first cycle; not when the frame that started
-                # the plant was itself a complete command (a drive without an enable, such as the C620),
-                # whose step's feedback has just gone out: a second frame would look like the next step
-                self.send_feedback()
-            if started:
-                dev.send_status()
-            was_running = dev.running
+            was_running = self._lockstep_frame(msg, clock(), was_running)
+
+    def _lockstep_frame(self, msg: can.Message, now: float, was_running: bool) -> bool:
+        """One received frame in lockstep (`was_running`: the drivers ran before it); returns whether they run now."""
+        dev = self.devices
+        if (self._compiled and was_running and msg.arbitration_id == WHEEL_TORQUE_CMD_ID and not msg.is_extended_id
+                and not msg.is_remote_frame and not msg.is_error_frame and dev.running):
+            # a torque command while the drivers run: checks, step and answer in one compiled call (as `_period`)
+            got = dev.period_compiled(self.plant, self.dt, bytes(msg.data), now)  # type: ignore[attr-defined]
+            if got is not None:
+                self._answer_stepped(*got)
+            return dev.running
+        done = self.handle(msg, now)
+        started = dev.running and not was_running
+        if done:
+            if self._compiled:  # (the native twin: one period per command set, an answer while running)
+                if dev.running:
+                    self._step_and_answer(1, None)
+            else:
+                if dev.running and dev.lockstep_step():
+                    self.advance(1)
+                if dev.running or dev.sync_driven:
+                    self.send_feedback()
+        elif started:
+            # the state at t = 0, for the controller's first cycle; not when the frame that started
+            # the plant was itself a complete command (a drive without an enable, such as the C620),
+            # whose step's feedback has just gone out: a second frame would look like the next step
+            self.send_feedback()
+        if started:
+            dev.send_status()
+        return dev.running
 
     def fault_to_zero_s(self, name: str) -> float | None:
         """Seconds from the timed fault `name` until the drivers produced zero torque for good (they did

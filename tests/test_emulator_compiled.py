@@ -99,16 +99,18 @@ def _stream(seed: int, n: int) -> list[tuple[float, int, list[can.Message]]]:
     return out
 
 
-def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], loop: bool = False) -> tuple:
-    """`loop`: each period as the real-time loop runs it (`_period`: with the compiled period on the loopback bus,
-    one compiled call for a period whose one frame is a torque command); else drain, tick, step and answer."""
+def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], mode: str = "calls") -> tuple:
+    """`mode` "calls": drain, tick, step and answer; "loop": each period as the real-time loop runs it (`_period`:
+    with the compiled period on the loopback bus, one compiled call for a period whose one frame is a torque
+    command); "lockstep": each frame as the lockstep loop takes it (`_lockstep_frame`)."""
     base = tempfile.mkdtemp(prefix="emc-")
     eb = can.Bus(interface="loopback", channel="c", base_dir=base)
     hb = can.Bus(interface="loopback", channel="c", base_dir=base, backlog=4000)
     clamp0 = (dict(DEFAULT_CLAMP_STATS.clamped), dict(DEFAULT_CLAMP_STATS.non_finite))
     events: list[str] = []
     try:
-        emu = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig(compiled_period=compiled),
+        emu = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig(compiled_period=compiled,
+                                                                        lockstep=mode == "lockstep"),
                             on_event=events.append)
         assert emu._compiled is compiled  # (both paths really run)
         hb.recv_batch(0.0)
@@ -117,16 +119,23 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], loo
         if compiled:
             real = emu.devices.period_compiled
             emu.devices.period_compiled = lambda *a: (fused.append(1), real(*a))[1]
-        now, per, kk = 1.0, [], 0
+        now, per, kk, running = 1.0, [], 0, False
         for k, (dt, periods, frames) in enumerate(stream):
             now += dt
             emu._now = now
-            for m in frames:
-                hb.send(m)
-            if loop:
+            if mode == "lockstep":
+                done = None
+                for m in frames:
+                    emu.frames_rx += 1
+                    running = emu._lockstep_frame(m, now, running)
+            elif mode == "loop":
+                for m in frames:
+                    hb.send(m)
                 kk += periods
                 done = emu._period(kk, now)
             else:
+                for m in frames:
+                    hb.send(m)
                 done = emu.drain(now)
                 emu.devices.tick(now, k)
                 emu._step_and_answer(periods, None)  # (the loops' advance + send_feedback)
@@ -134,7 +143,7 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], loo
                 emu.devices.send_status()
             per.append((done, [(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)], list(emu.plant.state),
                         emu.plant.t, emu.plant.applied, emu.zero_since))
-        if compiled and loop:
+        if compiled and mode != "calls":
             assert len(fused) > len(stream) // 2  # (most periods really are one compiled call)
         d = emu.devices
         clamp = ({k: v - clamp0[0].get(k, 0) for k, v in DEFAULT_CLAMP_STATS.clamped.items()},
@@ -150,18 +159,19 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], loo
         shutil.rmtree(base, ignore_errors=True)
 
 
-@pytest.mark.parametrize("seed,loop", [(1, False), (2, False), (3, True), (4, True)])
-def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(seed, loop):
+@pytest.mark.parametrize("seed,mode", [(1, "calls"), (2, "calls"), (3, "loop"), (4, "loop"), (5, "lockstep")])
+def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(seed, mode):
     stream = _stream(seed, 1500)
-    py, jit = _run(False, stream, loop), _run(True, stream, loop)
+    py, jit = _run(False, stream, mode), _run(True, stream, mode)
     for k, (a, b) in enumerate(zip(py[0], jit[0])):
         assert a == b, k  # the answers, plant state, time, applied torque, zero-torque clock of every period
     assert py[1:] == jit[1:]
     counts = py[8]
-    # the stream has every kind of rejection, and torques over the limit, watchdog trips and lost frames
+    # the stream has every kind of rejection, and torques over the limit, watchdog trips (not in lockstep: no
+    # watchdog there) and lost frames
     assert all(counts[x] > 0 for x in ("accepted", "bad_crc", "stale", "out_of_order", "wrong_dlc", "unknown_id",
                                        "skipped"))
-    assert py[3] > 0 and py[5] > 0 and py[6] > 0 and py[12] is not None
+    assert py[3] > 0 and py[5] > 0 and (py[6] > 0 or mode == "lockstep") and py[12] is not None
     assert any(lim for _, _, _, lim, _ in py[11]) or any(st != DriverState.ENABLED for st, *_ in py[11])
 
 
