@@ -106,11 +106,22 @@ def _messages(path: Path) -> list[tuple[str, int, int, int, bytes]]:
                 for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
 
 
-def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_thread_path(tmp_path):
-    ring = _lockstep_into_ring(1.0)
-    ref_ring = _copy(ring)
-    kw = dict(mode="hil-lockstep", config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS)
+@pytest.fixture(scope="module")
+def lockstep_ring():
+    return _lockstep_into_ring(1.0)
+
+
+# "hil": the wall clock of a real-time run, where the drain's CAN records are built together (RunFile.can_records);
+# "hil-lockstep": the run's own clock, where they go one by one
+@pytest.mark.parametrize("mode", ["hil", "hil-lockstep"])
+def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_thread_path(tmp_path, lockstep_ring,
+                                                                                            mode):
+    ring, ref_ring = _copy(lockstep_ring), _copy(lockstep_ring)
+    kw = dict(mode=mode, config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS)
     new = open_run_log(tmp_path / "new", "case2", "nnasmc-robust", inline=True, **kw)
+    built = []
+    can_records = new.run_file.can_records
+    new.run_file.can_records = lambda *a: built.append(can_records(*a)) or built[-1]  # type: ignore[method-assign]
     while ring.backlog:  # in small drains, as the process does, with a chunk closed between some of them
         process_writer.drain(ring, new, 700)
         new._next_flush = 0.0  # (the flush interval has passed)
@@ -128,6 +139,7 @@ def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_
     assert a[-1][0] == b[-1][0] == ch.EVENTS
     assert a[:-1] == b[:-1]  # (in the file's order: the chunks close at other points, the order is the same)
     assert s_new.bus_load == s_old.bus_load and s_new.bus_load["buses"]
+    assert built and all((b is None) == (mode == "hil-lockstep") for b in built)  # (which path wrote the frames)
 
 
 def test_an_inline_logger_that_cannot_write_counts_the_rest_and_leaves_a_torn_file(tmp_path):
@@ -239,3 +251,32 @@ def test_the_bus_load_meter_counts_arrays_as_it_counts_frames_one_by_one():
         i = hi
     sa, sb = a.summary(), b.summary()
     assert sa == sb and sa["buses"]["b"]["frames"] == n
+
+
+@pytest.mark.slow  # (four CLI runs)
+def test_analyze_and_export_read_the_one_thread_drains_file_as_the_two_thread_paths(tmp_path, lockstep_ring):
+    import subprocess
+    import sys
+
+    ring, ref_ring = _copy(lockstep_ring), _copy(lockstep_ring)
+    kw = dict(mode="hil", config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS)
+    new = open_run_log(tmp_path / "new", "case2", "nnasmc-robust", inline=True, **kw)
+    while ring.backlog:
+        process_writer.drain(ring, new)
+        new.pump()
+    new.set_summary({"stopped_by": "end"})
+    paths = [new.close().path]
+    old = open_run_log(tmp_path / "old", "case2", "nnasmc-robust", idle_s=0.1, **kw)
+    _two_thread_drain(ref_ring, old)
+    old.set_summary({"stopped_by": "end"})
+    paths.append(old.close().path)
+    outs = []
+    for p in paths:
+        a = subprocess.run([sys.executable, "-m", "mwov_hil", "analyze", str(p)], capture_output=True, text=True,
+                           timeout=120)
+        e = subprocess.run([sys.executable, "-m", "mwov_hil", "export", str(p), "--candump", "-"], capture_output=True,
+                           text=True, timeout=120)
+        assert a.returncode == 0 and e.returncode == 0, (a.stderr, e.stderr)
+        outs.append((a.stdout.replace(str(p), "RUN").replace(p.name, "RUN"), e.stdout))
+    assert outs[0][1] == outs[1][1] and outs[0][1].count("\n") > 4000
+    assert outs[0][0] == outs[1][0], "\n".join(outs[0][0].splitlines()[:40])

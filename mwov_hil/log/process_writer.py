@@ -16,6 +16,7 @@ import struct
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -54,7 +55,9 @@ _BUS_NAMES: dict[tuple[bytes, int], str] = {}
 
 def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
     """Write up to `limit` records of the ring into the inline `log`, each as it is unpacked (no queue, no second
-    thread: RunLogger.handlers); what a record's write raises goes to the logger's policy (record_failed)."""
+    thread: RunLogger.handlers); what a record's write raises goes to the logger's policy (record_failed). The
+    drain's CAN frames (most of its records) are read as arrays first: their Message records built by numpy
+    (RunFile.can_records) where the file allows it, and their bits counted by the bus-load meter as a batch."""
     mm = ring.mm
     recs = ring.take(limit)
     if log.failed:  # a write failed: what arrives is counted, never written
@@ -63,18 +66,25 @@ def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
         return len(recs)
     h_can, h_cycle, h_cmd, h_fb, h_truth, h_event = log.handlers(load_by_batch=True)
     names = _BUS_NAMES
-    can_offs: list[int] = []  # the CAN records written, for the bus-load meter
-    add_can = can_offs.append
+    can_offs = [off for rtype, off in recs if rtype == T_CAN]
+    cols = _can_columns(ring, can_offs) if can_offs else None
+    bulk = _can_bulk(log, cols) if cols is not None else None
+    put = log.run_file.put_record if bulk is not None else None
+    written: list[int] = []  # the CAN records written, for the bus-load meter
+    add_can = written.append
     for i, (rtype, off) in enumerate(recs):
         try:
             if rtype == T_CAN:
-                t, cid, tx, n, bt, data, flags, dlc, nb, name = F_CAN.unpack_from(mm, off)
-                bus = names.get((name, nb))
-                if bus is None:
-                    bus = name[:nb].decode("utf-8", "replace")
-                    if len(names) < 64:
-                        names[(name, nb)] = bus
-                h_can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, flags, dlc, bus)
+                if bulk is not None:
+                    put(*bulk())  # type: ignore[misc]  # (set with bulk)
+                else:
+                    t, cid, tx, n, bt, data, flags, dlc, nb, name = F_CAN.unpack_from(mm, off)
+                    bus = names.get((name, nb))
+                    if bus is None:
+                        bus = name[:nb].decode("utf-8", "replace")
+                        if len(names) < 64:
+                            names[(name, nb)] = bus
+                    h_can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, flags, dlc, bus)
                 add_can(off)
             elif rtype == T_CYCLE:
                 v = F_CYCLE.unpack_from(mm, off)
@@ -107,43 +117,99 @@ def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
             if log.failed:  # (an OSError): the rest of this drain is counted, never written
                 log.discard(len(recs) - i - 1)
                 break
-    if can_offs:
-        _meter_frames(ring, log.load_meter, can_offs)
+    if written:
+        assert cols is not None
+        _meter_frames(log.load_meter, cols if len(written) == len(can_offs) else _can_columns(ring, written))
     ring.release()
     return len(recs)
 
 
-#: the ring's CAN record (F_CAN) as a numpy record: the bus-load meter takes a drain's frames as arrays
-_CAN_DT = np.dtype({"names": ["t", "id", "tx", "n", "bt", "data", "flags", "dlc", "nb", "name"],
-                    "formats": ["<i8", "<u4", "u1", "u1", "<i8", ("u1", 64), "<i2", "<i2", "u1", "S63"],
-                    "offsets": [0, 8, 12, 13, 14, 22, 86, 88, 90, 91], "itemsize": F_CAN.size})
-assert struct.calcsize("<qIBBq64shhB") == 91 and _CAN_DT.itemsize == F_CAN.size
+#: the ring's CAN record (F_CAN: t_ns, id, tx, len, bus_t_ns, data, flags, dlc, bus length, bus), by field: (offset
+#: in the payload, numpy type, count)
+_CAN_FIELDS = {"t": (0, "<i8", 0), "id": (8, "<u4", 0), "tx": (12, "u1", 0), "n": (13, "u1", 0), "bt": (14, "<i8", 0),
+               "data": (22, "u1", 64), "flags": (86, "<i2", 0), "dlc": (88, "<i2", 0), "nb": (90, "u1", 0),
+               "name": (91, "u1", 63)}
+assert struct.calcsize("<qIBBq64shhB") == 91 and 91 + 63 == F_CAN.size
 
 
-def _meter_frames(ring: Ring, meter: RunLoadMeter, offs: list[int]) -> None:
+def _can_columns(ring: Ring, offs: list[int]) -> dict[str, np.ndarray]:
+    """The CAN records at these payload offsets, one array per field (copies: the slots are released after)."""
+    first = 64 + 16  # the payload of slot 0 (ring.py's layout)
+    idx = (np.array(offs, dtype=np.int64) - first) // ring.slot
+    out = {}
+    for name, (at, dt, count) in _CAN_FIELDS.items():
+        shape, strides = ((ring.n, count), (ring.slot, 1)) if count else ((ring.n,), (ring.slot,))
+        view = np.ndarray(shape, dtype=dt, buffer=ring.mm, offset=first + at, strides=strides)
+        try:
+            out[name] = view[idx]
+        finally:
+            del view  # (no export of the map outlives the drain: the ring can close)
+    return out
+
+
+def _one_bus(cols: dict[str, np.ndarray]) -> str | None:
+    """The bus of every frame of the columns, or None if they are on several."""
+    nb, name = cols["nb"], cols["name"]
+    if not (bool((nb == nb[0]).all()) and bool((name == name[0]).all())):
+        return None
+    return name[0, :int(nb[0])].tobytes().decode("utf-8", "replace")
+
+
+def _can_bulk(log: RunLogger, cols: dict[str, np.ndarray]) -> Callable[[], tuple[str, int, bytes]] | None:
+    """The next (topic, log time, record) of the drain's CAN frames, built together (RunFile.can_records, one call
+    per data length), or None where they go one by one: several buses, or a file that writes them one by one."""
+    bus = _one_bus(cols)
+    if bus is None:
+        return None
+    n = cols["n"]
+    lengths = np.unique(n).tolist()
+    if lengths[-1] > 64:
+        return None
+    rf = log.run_file
+
+    def build(sel: slice | np.ndarray, k: int) -> tuple[list[str], list[int], list[bytes]] | None:
+        c = cols
+        return rf.can_records(c["t"][sel], c["id"][sel], c["tx"][sel], c["data"][sel, :k], c["bt"][sel],
+                              c["flags"][sel], c["dlc"][sel], bus)
+
+    if len(lengths) == 1:
+        built = build(slice(None), lengths[0])
+        return None if built is None else zip(*built).__next__
+    topics: list[str] = []
+    lts: list[int] = []
+    recs: list[bytes] = []
+    where = []
+    for k in lengths:  # (a drain with frames of other lengths: each length together, then in the frames' order)
+        sel = np.flatnonzero(n == k)
+        built = build(sel, k)
+        if built is None:
+            return None
+        topics += built[0]
+        lts += built[1]
+        recs += built[2]
+        where.append(sel)
+    order = np.argsort(np.concatenate(where), kind="stable").tolist()
+    return zip([topics[i] for i in order], [lts[i] for i in order], [recs[i] for i in order]).__next__
+
+
+def _meter_frames(meter: RunLoadMeter, cols: dict[str, np.ndarray]) -> None:
     """A drain's CAN frames into the bus-load meter, in order, as arrays (RunLoadMeter.add_classic: no tuple and
     no Python per frame); frames of several buses, FD frames or odd IDs one by one as RunLogger did (`can`)."""
-    slot = ring.slot
-    first = 64 + 16  # the payload of slot 0 (ring.py's layout)
-    view = np.ndarray((ring.n,), dtype=_CAN_DT, buffer=ring.mm, offset=first, strides=(slot,))
-    try:
-        r = view[(np.array(offs, dtype=np.int64) - first) // slot]  # (a copy: the slots are released after this)
-    finally:
-        del view  # (no export of the map outlives the drain: the ring can close)
-    nb, name = int(r["nb"][0]), r["name"][0]
-    ids, lens = r["id"].astype(np.int64), r["n"].astype(np.int64)
-    flags = r["flags"].astype(np.int64)
+    ids, lens = cols["id"].astype(np.int64), cols["n"].astype(np.int64)
+    flags = cols["flags"].astype(np.int64)
     unknown = flags < 0  # (as RunLogger's meter: a 29-bit ID inferred from its value)
     flags[unknown] = np.where(ids[unknown] > 0x7FF, F_EXT, 0)
-    if bool((r["nb"] == nb).all() and (r["name"] == name).all()) and meter.classic_ok(ids, lens, flags):
-        bt, t = r["bt"], r["t"]
+    bus = _one_bus(cols)
+    if bus is not None and meter.classic_ok(ids, lens, flags):
+        bt, t = cols["bt"], cols["t"]
         stamps = np.where(bt >= 0, bt, t).astype(np.float64) / 1e9
-        meter.add_classic(stamps, ids, r["data"][:, :8], lens, flags, r["dlc"], name[:nb].decode("utf-8", "replace"))
+        meter.add_classic(stamps, ids, cols["data"][:, :8], lens, flags, cols["dlc"], bus)
         return
-    mm = ring.mm
-    for off in offs:
-        t, cid, tx, n, bt, data, fl, dlc, nb, name = F_CAN.unpack_from(mm, off)
-        meter.can(t, cid, data[:n], bool(tx), None if bt < 0 else bt, fl, dlc, name[:nb].decode("utf-8", "replace"))
+    for j in range(len(ids)):
+        nj, nbj, btj = int(lens[j]), int(cols["nb"][j]), int(cols["bt"][j])
+        meter.can(int(cols["t"][j]), int(cols["id"][j]), cols["data"][j, :nj].tobytes(), bool(cols["tx"][j]),
+                  None if btj < 0 else btj, int(cols["flags"][j]), int(cols["dlc"][j]),
+                  cols["name"][j, :nbj].tobytes().decode("utf-8", "replace"))
 
 
 #: how often the ring is drained, and the chunk closed (the writer's flush interval): ~420 records at 1 kHz per

@@ -207,24 +207,118 @@ def fast_add_message(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, i
     return add
 
 
-def fast_put_record(w: Writer, chunk_size: int, rf: "RunFile") -> Callable[[str, int, bytes], None] | None:
-    """`RunFile._put` of a Message record packed whole by the caller (schemas.frame_record,
-    FixedLayout.record_encoder): ``put(topic, log_time, record)``, `_fast_add_record` then the RunFile's tee
-    and counts. None where `fast_add_message` would fall back to mcap's public add_message."""
-    add_record = _fast_add_record(w, chunk_size)
-    if add_record is None:
+#: Message records held by `fast_put_record` before they go into the chunk together (a log writer drain's are
+#: ~160; the bound keeps an offline writer that never flushes from holding more than ~100 kB)
+PUT_BATCH = 1024
+
+
+def _fast_add_records(w: Writer, chunk_size: int) -> Callable[[list[int], list[int], list[bytes]], None] | None:
+    """``add_many(channel_ids, log_times, records)``: `_fast_add_record` of each, in order, with the bookkeeping
+    done once for the batch by numpy: one write of the joined records, their offsets from the lengths, each
+    channel's (log time, offset) pairs, the chunk's and the file's time range and counts. The same records,
+    offsets, index and statistics; a chunk past `chunk_size` closes after the batch, not inside it. None with
+    another mcap."""
+    if _fast_add_record(w, chunk_size) is None:  # (the same private state, the same version)
+        return None
+    cb = w._Writer__chunk_builder  # type: ignore[attr-defined]
+    st = w._Writer__statistics  # type: ignore[attr-defined]
+    finalize = w._Writer__finalize_chunk  # type: ignore[attr-defined]
+    rw, indices, counts = cb.record_writer, cb.message_indices, st.channel_message_counts
+
+    def add_many(cids: list[int], lts: list[int], recs: list[bytes]) -> None:
+        import numpy as np
+
+        n = len(recs)
+        if not n:
+            return
+        buf = rw._buffer
+        off0 = buf.tell()
+        buf.write(b"".join(recs))
+        offs = np.empty(n, dtype=np.uint64)
+        offs[0] = off0
+        if n > 1:
+            np.cumsum(np.fromiter(map(len, recs[:-1]), np.uint64, n - 1), out=offs[1:])
+            offs[1:] += off0
+        c = np.fromiter(cids, np.int64, n)
+        t = np.fromiter(lts, np.uint64, n)
+        first = int(c[0])
+        if bool((c == first).all()):
+            groups = [first]
+        else:  # (in the order of their first message: the chunk writes its indexes in the order it met them)
+            u, at = np.unique(c, return_index=True)
+            groups = u[np.argsort(at)].tolist()
+        for cid in groups:  # each channel's index in the file's order
+            if len(groups) == 1:
+                tc, oc = t, offs
+            else:
+                sel = c == cid
+                tc, oc = t[sel], offs[sel]
+            mi = indices.get(cid)
+            if mi is None:
+                mi = indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
+            mi.records.extend(zip(tc.tolist(), oc.tolist()))
+            counts[cid] += len(tc)
+        lo, hi = int(t.min()), int(t.max())
+        if cb.num_messages == 0 or lo < cb.message_start_time:
+            cb.message_start_time = lo
+        if hi > cb.message_end_time:
+            cb.message_end_time = hi
+        cb.num_messages += n
+        if st.message_count == 0 or lo < st.message_start_time:
+            st.message_start_time = lo
+        if hi > st.message_end_time:
+            st.message_end_time = hi
+        st.message_count += n
+        if buf.tell() > chunk_size:
+            finalize()
+
+    return add_many
+
+
+def fast_put_record(w: Writer, chunk_size: int,
+                    rf: "RunFile") -> tuple[Callable[[str, int, bytes], None], Callable[[int, int, bytes], None],
+                                            Callable[[], None]] | None:
+    """``(put, commit)``: `RunFile._put` of a Message record packed whole by the caller (schemas.frame_record,
+    FixedLayout.record_encoder): ``put(topic, log_time, record)`` tees and counts it at once and holds it;
+    ``hold(channel_id, log_time, record)`` only holds it (RunFile's other messages, their record built by
+    `fast_add_message`'s head); ``commit()`` hands what is held to the chunk (`_fast_add_records`), which it does
+    itself every PUT_BATCH records. The RunFile commits before anything else reaches the writer (metadata, a
+    flush, the footer), so the file's order is the order of the calls. None where `fast_add_message` would fall back to
+    mcap's public add_message."""
+    add_many = _fast_add_records(w, chunk_size)
+    if add_many is None:
         return None
     cids, topic_counts, head = rf.cid, rf.counts, schemas.MCAP_MESSAGE_HEAD_SIZE
+    held_c: list[int] = []
+    held_t: list[int] = []
+    held_r: list[bytes] = []
+
+    def commit() -> None:
+        if held_r:
+            c, t, r = held_c[:], held_t[:], held_r[:]
+            del held_c[:], held_t[:], held_r[:]
+            add_many(c, t, r)
+
+    def hold(channel_id: int, log_time: int, record: bytes) -> None:
+        held_c.append(channel_id)
+        held_t.append(log_time)
+        held_r.append(record)
+        if len(held_r) >= PUT_BATCH:
+            commit()
 
     def put(topic: str, log_time: int, record: bytes) -> None:
-        add_record(cids[topic], log_time, record)
+        held_c.append(cids[topic])
+        held_t.append(log_time)
+        held_r.append(record)
         if rf.tee is not None:
             rf.tee(topic, log_time, record[head:])
         topic_counts[topic] += 1
         rf.messages_written += 1
         rf.part_messages += 1
+        if len(held_r) >= PUT_BATCH:
+            commit()
 
-    return put
+    return put, hold, commit
 
 
 #: the time base of the logs written by this version (run metadata "stamps"); logs without it put the
@@ -281,9 +375,7 @@ class RunFile:
         self._fb_due = False  # the next /wheels/feedback belongs to the cycle just written
         self._truth_held: list[tuple[int, float, float, float, float]] = []
         self.truth_after_end = 0
-        self._add = fast_add_message(self._w, CHUNK_SIZE) if fast else self._w.add_message
-        #: `_put` of the per-cycle messages packed with their record head in one go (None: encode, then _put)
-        self._put_rec = fast_put_record(self._w, CHUNK_SIZE, self) if fast else None
+        self._wire()
         self._rec_cycle = schemas.CONTROL.record_encoder(self.cid[ch.CONTROL])
         self._rec_cmd = schemas.WHEEL_COMMAND.record_encoder(self.cid[ch.WHEELS_COMMAND])
         self._rec_fb = schemas.WHEEL_FEEDBACK.record_encoder(self.cid[ch.WHEELS_FEEDBACK])
@@ -311,6 +403,24 @@ class RunFile:
             cid.update(_ros2().register(w.register_schema, w.register_channel))
         return w, cid
 
+    def _wire(self) -> None:
+        """The message writers of the current mcap Writer: `_add` (a message given as its data) and `_put_rec` (the
+        per-cycle messages packed with their record head in one go; None: encode, then _put). With mcap 1.6.0 both
+        hold their records, in the calls' order, until `commit` (fast_put_record)."""
+        self._put_rec: Callable[[str, int, bytes], None] | None = None
+        self.commit: Callable[[], None] = _nothing
+        add = fast_add_message(self._w, CHUNK_SIZE) if self._fast else self._w.add_message
+        self._add = add
+        pr = fast_put_record(self._w, CHUNK_SIZE, self) if self._fast else None
+        if pr is not None:
+            self._put_rec, hold, self.commit = pr
+            pack = _MSG_HEAD.pack
+
+            def add_held(channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
+                hold(channel_id, log_time, pack(5, 22 + len(data), channel_id, 0, log_time, publish_time) + data)
+
+            self._add = add_held
+
     @property
     def last_t_s(self) -> float | None:
         """Controller time of the latest cycle written."""
@@ -334,6 +444,7 @@ class RunFile:
         Call it at a cycle boundary (after a cycle's /wheels/feedback). The run's clock, the pose
         decimation and truth held back for the next cycle carry over, so the parts read as one run.
         Returns what the closed part holds ({"file", "messages", "bytes", "first_t_s", "last_t_s"})."""
+        self.commit()
         self._w.finish()
         self._stream.close()
         done = {"file": self.path.name, "messages": self.part_messages, "bytes": self._stream.pos,
@@ -343,8 +454,7 @@ class RunFile:
         self._stream = Unbuffered(fd)
         self._w, cid = self._open_writer(self._stream, self.ros2)
         assert cid == self.cid, "channel ids differ between parts"
-        self._add = fast_add_message(self._w, CHUNK_SIZE) if self._fast else self._w.add_message
-        self._put_rec = fast_put_record(self._w, CHUNK_SIZE, self) if self._fast else None
+        self._wire()
         self.part_messages = 0
         self.part_first_t_s = None
         for name, values in metadata.items():
@@ -355,10 +465,12 @@ class RunFile:
 
     # --- records written once -------------------------------------------------------------------
     def write_metadata(self, name: str, values: Mapping[str, Any]) -> None:
+        self.commit()
         self._w.add_metadata(name, md.encode(values))
 
     def write_attachment(self, name: str, data: bytes, t_ns: int) -> None:
         media = _MEDIA_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
+        self.commit()
         self._w.add_attachment(create_time=t_ns, log_time=t_ns, name=name, media_type=media, data=bytes(data))
 
     # --- messages ---------------------------------------------------------------------------------
@@ -381,6 +493,7 @@ class RunFile:
                       message_encoding: str) -> int:
         """Register one more channel (an imported capture's decoded signals) in this part; returns its id
         for `put_extra`. Not carried into the next part of a split run."""
+        self.commit()
         sid = self._w.register_schema(name=schema_name, encoding=schema_encoding, data=schema_data)
         return self._w.register_channel(topic, message_encoding, sid)
 
@@ -434,6 +547,42 @@ class RunFile:
             self._put_ros("/to_can_bus" if tx else "/from_can_bus", lt, r2.encode_frame(
                 b, bus, can_id, bool(flags & schemas.F_RTR), bool(flags & schemas.F_EXT), bool(flags & schemas.F_ERR),
                 len(data) if dlc < 0 else dlc, bytes(data)), b)
+
+    def can_records(self, t_ns: Any, can_ids: Any, tx: Any, data: Any, bus_t_ns: Any, flags: Any, dlc: Any,
+                    bus: str) -> tuple[list[str], list[int], list[bytes]] | None:
+        """`can` of k frames of one bus and one data length at once, encoded by numpy (schemas.frame_records) but
+        not written: (topics, log times, records), each to go to `put_record` in the run's order. Arrays of k as
+        `can` takes them (`data` (k, n) uint8, `bus_t_ns` -1 where none, `flags` and `dlc` -1 where unknown). None
+        where `can` one by one must do it: a lockstep clock (its stamps depend on the cycles between the frames),
+        the ROS 2 channels, mcap's public path, or values the struct would refuse."""
+        import numpy as np
+
+        if self._put_rec is None or self._r2 is not None or self.clock == "lockstep":
+            return None
+        t = np.asarray(t_ns, dtype=np.int64)
+        bt = np.asarray(bus_t_ns, dtype=np.int64)
+        ids = np.asarray(can_ids, dtype=np.int64)
+        fl = np.asarray(flags, dtype=np.int64)
+        dl = np.asarray(dlc, dtype=np.int64)
+        k, n = data.shape
+        if not k or (t < 0).any() or (bt < -1).any() or (ids < 0).any() or (ids > 0xFFFFFFFF).any() \
+                or (dl > 0xFFFFFFFF).any():
+            return None
+        fl = np.where(fl < 0, np.where(ids > 0x7FF, schemas.F_EXT, 0), fl)
+        txb = np.asarray(tx, dtype=bool)
+        stamped = bt >= 0
+        b = np.where(stamped, bt, t)
+        cid_tx, cid_rx = self.cid[ch.CAN_TX], self.cid[ch.CAN_RX]
+        recs = schemas.frame_records(np.where(txb, cid_tx, cid_rx), t, b, ids, txb, data, fl,
+                                     np.where(dl < 0, n, dl), bus, t, stamped)
+        topics = [ch.CAN_TX if x else ch.CAN_RX for x in txb.tolist()]
+        return topics, t.tolist(), recs
+
+    @property
+    def put_record(self) -> Callable[[str, int, bytes], None]:
+        """Write a Message record `can_records` built: ``put(topic, log_time, record)`` (only where it gave any)."""
+        assert self._put_rec is not None
+        return self._put_rec
 
     def cycle(self, t_ns: int, values: Sequence[float]) -> None:
         # encoded first: a malformed record raises before any state changes
@@ -553,6 +702,7 @@ class RunFile:
     # --- life cycle -------------------------------------------------------------------------------
     def flush(self) -> None:
         """Close the current chunk and hand it to the OS (survives SIGKILL; no fsync: not power loss)."""
+        self.commit()
         self._w.flush()
 
     def drop_held_truth(self) -> int:
@@ -572,6 +722,7 @@ class RunFile:
         self.drop_held_truth()
         self._finished = True
         try:
+            self.commit()
             self._w.finish()
         finally:
             self._stream.close()
@@ -581,6 +732,10 @@ class RunFile:
         """Close the fd without a footer (after a write error): `mwov-hil recover` can still read it."""
         self._finished = True
         self._stream.close()
+
+
+def _nothing() -> None:
+    pass
 
 
 def _ros2() -> Any:

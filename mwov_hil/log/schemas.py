@@ -353,6 +353,50 @@ def frame_record(channel_id: int, log_time: int, bus_t_ns: int, can_id: int, tx:
                 bus_t_ns if host_t_ns is None else host_t_ns, 0x70, bool(bus_stamped), tail, data)
 
 
+_FLAG_TABLE = np.frombuffer(b"".join(_FLAG_BYTES), dtype=np.uint8).reshape(128, 14)
+#: (bus name, data length) -> the numpy record of `frame_record`'s bytes (frame_records)
+_FRAME_DTYPES: dict[tuple[str, int], tuple[np.dtype, np.ndarray]] = {}
+
+
+def frame_records(channel_ids: np.ndarray, log_times: np.ndarray, bus_t_ns: np.ndarray, can_ids: np.ndarray,
+                  tx: np.ndarray, data: np.ndarray, flags: np.ndarray, dlc: np.ndarray, bus: str,
+                  host_t_ns: np.ndarray, bus_stamped: np.ndarray) -> list[bytes]:
+    """`frame_record` of k frames of one bus and one data length n at once (numpy, no struct per frame): arrays of
+    k (`data` (k, n) uint8, `dlc` the field's value, `flags` known), the same bytes per frame. The caller checks
+    the ranges the struct would (stamps and IDs unsigned, the DLC a u32): out of range, numpy wraps instead of
+    raising."""
+    k, n = data.shape
+    plan = _FRAME_DTYPES.get((bus, n))
+    if plan is None:
+        name = bus.encode()
+        tail = b"\x62" + _varint(len(name)) + name + b"\x2A" + _varint(n)
+        names = ["op", "len", "ch", "seq", "lt", "pub", "t1", "bt", "t2", "id", "fl", "t3", "dlc", "t4", "host", "t5",
+                 "st", "tail", "data"]
+        formats = ["u1", "<u8", "<u2", "<u4", "<u8", "<u8", "u1", "<u8", "u1", "<u4", ("u1", 14), "u1", "<u4", "u1",
+                   "<u8", "u1", "u1", ("u1", len(tail)), ("u1", n)]
+        offs, at = [], 0
+        for f in formats:
+            offs.append(at)
+            at += np.dtype(f).itemsize  # type: ignore[call-overload]
+        dt = np.dtype({"names": names, "formats": formats, "offsets": offs, "itemsize": at})
+        assert at == MCAP_MESSAGE_HEAD_SIZE + CAN2_HEAD_SIZE + len(tail) + n
+        plan = (dt, np.frombuffer(tail, dtype=np.uint8))
+        if len(_FRAME_DTYPES) < 1024:
+            _FRAME_DTYPES[(bus, n)] = plan
+    dt, tail_arr = plan
+    r = np.empty(k, dtype=dt)
+    r["op"], r["len"], r["ch"], r["seq"] = 5, dt.itemsize - MCAP_MESSAGE_HEAD_SIZE + 22, channel_ids, 0
+    r["lt"], r["pub"], r["bt"] = log_times, bus_t_ns, bus_t_ns
+    r["t1"], r["t2"], r["t3"], r["t4"], r["t5"] = 0x09, 0x15, 0x5D, 0x69, 0x70
+    r["id"] = can_ids
+    r["fl"] = _FLAG_TABLE[(flags & 63) | np.where(tx, 64, 0)]
+    r["dlc"], r["host"], r["st"], r["tail"] = dlc, host_t_ns, bus_stamped, tail_arr
+    if n:
+        r["data"] = data
+    blob, size = r.tobytes(), dt.itemsize
+    return [blob[i:i + size] for i in range(0, k * size, size)]
+
+
 def encode_can(bus_t_ns: int, can_id: int, extended: bool, tx: bool, data: bytes) -> bytes:
     """A version-1 hil.CanFrame (fields 1-5): kept for tests of old logs and tools that wrote them."""
     n = len(data)

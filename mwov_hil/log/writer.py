@@ -557,6 +557,13 @@ class RunLogger:
         return h_can, self._h_cycle, self._h_cmd, self._h_fb, self._h_truth, self._h_event
 
     @property
+    def run_file(self) -> RunFile:
+        """The file an inline producer writes (RunFile.can_records, put_record): not for a threaded logger."""
+        if self._thread is not None:
+            raise LogError("run_file is for an inline RunLogger (the writer thread owns the file)")
+        return self._file
+
+    @property
     def load_meter(self) -> Any:
         """The run's bus-load meter (log/bus_load.RunLoadMeter): an inline producer's `handlers(load_by_batch=True)`
         feeds it."""
