@@ -5,7 +5,8 @@
   RunFile encoders and chunk writes, the bus-load meter, a chunk flush every 50 cycles, run synchronously
   in this thread (thread CPU time; no thread hand-off, no ring).
 - writer drain: the log writer process's own work for the same mix, hot, in one thread: the ring filled by the
-  controller's put side, drained 20 cycles at a time and written, a chunk closed every 50 cycles (thread CPU;
+  controller's put side, drained a drain interval at a time and written, a chunk closed at the first drain after
+  50 ms, as that checkout's process does (thread CPU;
   each side runs its own drain: the one-thread inline one, or the older drain into the queue plus the writer
   thread's loop body).
 - writer process: the whole log writer process (`python -m mwov_hil.log.process_writer`, every thread) at 1 kHz
@@ -90,10 +91,10 @@ def writer_us(cycles: int) -> float:
 
 def writer_drain_us(cycles: int) -> float:
     """Median over 3 blocks of the log writer process's work per cycle, hot, in this thread (us): the ring filled
-    with `cycles` cycles of the mix by the controller's put side, then drained 20 cycles at a time (a 20 ms drain
-    at 1 kHz) and written, a chunk closed every 50 cycles. A checkout whose RunLogger has `handlers` runs its
-    one-thread drain (process_writer.drain into an inline RunLogger); an older one its drain into the queue, then
-    the writer thread's loop body, here."""
+    with `cycles` cycles of the mix by the controller's put side, then drained one drain interval at a time (its
+    DRAIN_S: 20 or 50 ms at 1 kHz) and written, the chunk closed at the first drain after 50 ms. A checkout whose
+    RunLogger has `handlers` runs its one-thread drain (process_writer.drain into an inline RunLogger); an older
+    one its drain into the queue, then the writer thread's loop body, here."""
     from mwov_hil.log import process_writer
     from mwov_hil.log.process_logger import SLOT_SIZE, ProcessRunLogger
     from mwov_hil.log.ring import Ring
@@ -101,7 +102,8 @@ def writer_drain_us(cycles: int) -> float:
     from mwov_hil.log.writer import RunLogger, start_run_file
 
     inline = hasattr(RunLogger, "handlers")
-    per_drain = 20 * 8 + 2  # records of 20 cycles (8 a cycle, truth every 10th)
+    drain_s = float(getattr(process_writer, "DRAIN_S", 0.02))  # this checkout's drain interval
+    per_drain = round(drain_s * 1000 * 8.1)  # the records of one drain interval (8 a cycle, truth every 10th)
     with tempfile.TemporaryDirectory(prefix="aux-drain-") as d:
         rf = start_run_file(Path(d), "bench", "nnasmc", mode="hil", config={}, attachments={}, has_nn=True,
                             start_ns=time.time_ns())
@@ -135,11 +137,13 @@ def writer_drain_us(cycles: int) -> float:
                     put.truth(now, v[1], v[2], v[3], v[4])
             assert ring.dropped == 0, "the ring is too small for --cycles"
             c0 = time.thread_time()
-            drains = 0
+            clock = since = 0.0
             while ring.backlog:
                 process_writer.drain(ring, log, per_drain)
-                drains += 1
-                due = drains % 5 in (2, 0)  # a chunk every 50 ms: after 40 ms, then 60 ms
+                clock += drain_s
+                due = clock - since >= 0.05 - 1e-9  # the chunk closes at the first drain after its 50 ms
+                if due:
+                    since = clock
                 if inline:
                     if due:
                         log._next_flush = 0.0
