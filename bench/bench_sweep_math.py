@@ -165,9 +165,11 @@ def chunk_overhead(samples: int, duration: float, chunk: int, math_: str) -> dic
                 mm = None
         c = time.process_time()
         if mm is not None:
-            mm.engine()(compiled.np.ascontiguousarray(P), compiled.np.ascontiguousarray(S0.copy()), pk["e"],
-                        pk["times"], pk["shapes"], pk["mt"], pk["gn"], pk["tables"], pk["dt"], pk["sub"],
-                        compiled.SETTLE_S, compiled.DIVERGE_M, out, mm.shared_reference(pk["e"]))
+            with mm.vector_checks():
+                mm.engine(mm.layer_of(P))(compiled.np.ascontiguousarray(P), compiled.np.ascontiguousarray(S0.copy()),
+                                          pk["e"], pk["times"], pk["shapes"], pk["mt"], pk["gn"], pk["tables"],
+                                          pk["dt"], pk["sub"], compiled.SETTLE_S, compiled.DIVERGE_M, out,
+                                          mm.shared_reference(pk["e"]))
         else:
             eng(
                 compiled.np.ascontiguousarray(P),

@@ -123,8 +123,19 @@ def test_member_loops_compile_to_vector_code():
     p, s0 = ROBUST.kernel.pack_fast([st.inner for st in stacks])
     pk = pack(scs, stacks)
     fn = numba.njit(error_model="numpy")(mm.run_mm)
-    fn(p, s0.copy(), pk["e"], pk["times"], pk["shapes"], pk["mt"], pk["gn"], pk["tables"], pk["dt"], pk["sub"], 1.0,
-       1.0, np.zeros((2, 20)), True)
+    with mm.vector_checks():  # as engine() compiles it
+        fn(p, s0.copy(), pk["e"], pk["times"], pk["shapes"], pk["mt"], pk["gn"], pk["tables"], pk["dt"], pk["sub"],
+           1.0, 1.0, np.zeros((2, 20)), True)
     asm = "\n".join(fn.inspect_asm().values())
     for op in ("vmulpd", "vdivpd", "vroundpd"):
         assert re.search(rf"\b{op}\s+[^\n]*ymm", asm), op
+
+
+@pytest.mark.slow
+@needs_numba
+def test_member_major_in_blocks_of_at_most_max_lanes():
+    scs = study(mm.MAX_LANES * 2 + 44, 0.3, seed=4)  # three blocks of 100
+    one, _ = run_compiled(scs, [build_stack(sc, "nnasmc-robust", None) for sc in scs], ROBUST.kernel, True, fast=True)
+    got = mm.run_member_major(scs, [build_stack(sc, "nnasmc-robust", None) for sc in scs], ROBUST.kernel, True)
+    assert got is not None
+    _same(one, got)

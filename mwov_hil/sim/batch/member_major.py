@@ -24,12 +24,13 @@ vector forms next to the plant integration), delays 0..3. Anything else runs the
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import inspect
 import math
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -46,8 +47,14 @@ from mwov_hil.sim.batch.compiled import (
     SNOISE, SR_HI, SR_LO, SR_ON, ST_R4, ST_R4K, STEPS, TLSB, TR_HI, TR_LO, TR_ON, UKIND, VMAX, WMAX, X0, Y0, _env, _ref,
 )
 
+#: the RBF layer's shape: PW units (G0 x G1 Gaussians and the bias), constants of each generated engine (engine())
+PW, G0, G1 = 10, 3, 3
 #: the controllers this engine runs (a chunk of any other runs compiled.run_members, one member at a time)
 CONTROLLERS = ("nnasmc-robust",)
+#: runs per engine call: a chunk of more runs goes in equal blocks of at most this many. A block's state is
+#: ~450 rows of its runs (~450 KiB at 128): per member-step, 32-128 runs cost about the same, 256 ~30 % more, 512
+#: ~80 % more (the rows no longer stay in the core's caches between the period's loops)
+MAX_LANES = 128
 #: control periods of sensor noise drawn ahead per block (8 values a member-period: 64 KiB at 128 members)
 NOISE_BLOCK = 8
 
@@ -140,18 +147,24 @@ def _noise_block(ET: np.ndarray, MT: np.ndarray, GN: np.ndarray, nb: int, Z: np.
             g = u2[p]
             u1[p] = c * g
             u2[p] = s * g
-        pos = 0
-        for k in range(nb):
-            for sl in range(8):
-                if (sl < 4 and na == 0) or (sl >= 4 and ns == 0):
-                    continue
-                if f == 1 and pos == 0:
-                    val = GN[m]
-                else:
-                    vi = pos - f
-                    val = u1[vi // 2] if vi % 2 == 0 else u2[vi // 2]
-                Z[k, sl, m] = val
-                pos += 1
+        if f == 0 and na == 4 and ns == 4:  # the usual stream: no cached value, both sensors noisy
+            for k in range(nb):
+                for q in range(4):
+                    Z[k, 2 * q, m] = u1[4 * k + q]
+                    Z[k, 2 * q + 1, m] = u2[4 * k + q]
+        else:
+            pos = 0
+            for k in range(nb):
+                for sl in range(8):
+                    if (sl < 4 and na == 0) or (sl >= 4 and ns == 0):
+                        continue
+                    if f == 1 and pos == 0:
+                        val = GN[m]
+                    else:
+                        vi = pos - f
+                        val = u1[vi // 2] if vi % 2 == 0 else u2[vi // 2]
+                    Z[k, sl, m] = val
+                    pos += 1
         if (need - f) % 2 == 1:
             GN[m] = u2[npairs - 1]
             mt[625] = 1
@@ -370,11 +383,9 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
     hh, h6 = 0.5 * h, h / 6.0
     ET = np.ascontiguousarray(E.T)
     PT = np.ascontiguousarray(P.T)
-    pw = int(P[0, _PW])
-    ho = 4 * pw
+    ho = 4 * PW
     dot_fused = P[0, _DOT] == 1.0
-    fo = _KO + 4 * pw
-    g0, g1 = int(P[0, fo + 1]), int(P[0, fo + 2])
+    fo = _KO + 4 * PW
     co = fo + 8
     WS = np.ascontiguousarray(S.T)  # W (4 x pw), then h (4 x pw)
     A = np.zeros((_NPL, nm))
@@ -460,40 +471,40 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
                 CT[18, m] = fexp1(PT[fo + 5, m] * z0 * ib2)
                 CT[19, m] = fexp1(PT[fo + 7, m] * z1 * ib2)
                 CT[8 + i, m] = 0.0
-            for a_ in range(g0):
+            for a_ in range(G0):
                 for m in range(nm):
                     CT[17, m] = CT[16, m]
-                for b_ in range(g1):
-                    j = a_ * g1 + b_
+                for b_ in range(G1):
+                    j = a_ * G1 + b_
                     for m in range(nm):
                         hj = CT[17, m] * PT[co + j, m]
-                        WS[ho + i * pw + j, m] = hj
+                        WS[ho + i * PW + j, m] = hj
                         CT[20, m] = 1.0 if hj > 0.01 else CT[20, m]
-                        CT[8 + i, m] += WS[i * pw + j, m] * hj
+                        CT[8 + i, m] += WS[i * PW + j, m] * hj
                         CT[17, m] *= CT[19, m]
                 for m in range(nm):
                     CT[16, m] *= CT[18, m]
-            for j in range(g0 * g1, pw):
+            for j in range(G0 * G1, PW):
                 for m in range(nm):
-                    WS[ho + i * pw + j, m] = 1.0
-                    CT[8 + i, m] += WS[i * pw + j, m]
+                    WS[ho + i * PW + j, m] = 1.0
+                    CT[8 + i, m] += WS[i * PW + j, m]
         # --- _learn_out: the weights' update and projection, the torques ---
         for i in range(4):
             for m in range(nm):
                 CT[21, m] = 0.0
-            for j in range(pw):
+            for j in range(PW):
                 for m in range(nm):
                     sc = PT[_DTP, m] * PT[_GAM, m] * CT[i, m]  # (dt gamma) s, as _learn_out
-                    v = WS[i * pw + j, m] * PT[_LEAK, m] + WS[ho + i * pw + j, m] * sc
-                    WS[i * pw + j, m] = v
+                    v = WS[i * PW + j, m] * PT[_LEAK, m] + WS[ho + i * PW + j, m] * sc
+                    WS[i * PW + j, m] = v
                     CT[21, m] = fma(v, v, CT[21, m]) if dot_fused else CT[21, m] + v * v
             for m in range(nm):
                 wmx = PT[_WMX, m]
                 n2 = CT[21, m]
                 CT[22, m] = wmx / math.sqrt(n2) if n2 > wmx * wmx else 1.0
-            for j in range(pw):
+            for j in range(PW):
                 for m in range(nm):
-                    WS[i * pw + j, m] = WS[i * pw + j, m] * CT[22, m]
+                    WS[i * PW + j, m] = WS[i * PW + j, m] * CT[22, m]
             for m in range(nm):
                 s = CT[i, m]
                 z = s * PT[_IPHI, m]
@@ -557,7 +568,7 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
             CT[20, m] = 0.0
         for m in range(nm):  # the guard's reset after a non-finite torque (rare)
             if MET[_OK, m] == 0.0:
-                for j in range(4 * pw):
+                for j in range(4 * PW):
                     WS[j, m] = 0.0
         if t >= settle:
             late += 1
@@ -615,20 +626,22 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
             break
 
 
-_ENGINE: list[Callable[..., None]] = []
+_ENGINES: dict[tuple[int, int, int], Callable[..., None]] = {}
 _RUN_SRC = inspect.getsource(run_mm)
 _DIGEST_FILES = (Path(__file__), Path(_fastmath.__file__), Path(_fastmath.__file__).with_name("jit.py"),
                  Path(__file__).with_name("compiled.py"))
 
 
-def engine_name() -> str:
-    """The generated module's name: the sources involved and numba's version, hashed (an edit compiles afresh)."""
+def engine_name(layer: tuple[int, int, int]) -> str:
+    """The generated module's name: the sources involved, the layer's shape and numba's version, hashed (an
+    edit compiles afresh)."""
     digest = hashlib.sha256()
     digest.update(_RUN_SRC.encode())
     for f in _DIGEST_FILES:
         digest.update(hashlib.sha256(f.read_bytes()).digest())
     digest.update(JIT_DIGEST.encode())
     digest.update(NUMBA_VERSION.encode())
+    digest.update(repr(layer).encode())
     return f"mwov_engine_mm_nnasmc_robust_{digest.hexdigest()[:16]}"
 
 
@@ -636,20 +649,21 @@ def is_cached(name: str) -> bool:
     return any((cache_dir() / "__pycache__").glob(f"{name}.*.nbi"))
 
 
-def engine() -> Callable[..., None]:
-    """run_mm compiled and cached in the kernel cache (as compiled.engine_for's engines), loaded once per
-    process; says so on stderr when this call compiles it."""
-    if _ENGINE:
-        return _ENGINE[0]
+def engine(layer: tuple[int, int, int] = (PW, G0, G1)) -> Callable[..., None] | None:
+    """run_mm for an RBF layer of `layer` = (units, grid rows, grid columns), cached in the kernel cache (as
+    compiled.engine_for's engines) and loaded once per process; None where it cannot be cached and the layer
+    is not this module's own. Call it inside vector_checks(): its first call compiles it (and says so)."""
+    if layer in _ENGINES:
+        return _ENGINES[layer]
     if not HAVE_NUMBA:  # pragma: no cover - run_compiled is not used without numba
-        _ENGINE.append(run_mm)
-        return run_mm
-    name = engine_name()
+        return run_mm if layer == (PW, G0, G1) else None
+    name = engine_name(layer)
     text = (
         f'"""Generated by {__name__}.engine (do not edit)."""\n'
         "import math\nimport numpy as np\nimport numba\n"
         f"from {__name__.rsplit('.', 1)[0]} import member_major as _mm\n"
-        "globals().update({k: v for k, v in vars(_mm).items() if not k.startswith('__')})\n\n\n"
+        "globals().update({k: v for k, v in vars(_mm).items() if not k.startswith('__')})\n"
+        f"PW, G0, G1 = {layer[0]!r}, {layer[1]!r}, {layer[2]!r}\n\n\n"
         f"{_RUN_SRC}\n\nrun = numba.njit(cache=True, error_model='numpy')(run_mm)\n"
     )
     try:
@@ -658,12 +672,37 @@ def engine() -> Callable[..., None]:
                              f"cached in {cache_dir()}\n")
             sys.stderr.flush()
         fn = load_generated(name, text).run
-    except OSError:  # no writable cache: compiled in memory, in this process only
+    except OSError:  # no writable cache: compiled in memory, in this process only (this module's layer only)
+        if layer != (PW, G0, G1):
+            return None
         import numba
 
         fn = numba.njit(error_model="numpy")(run_mm)
-    _ENGINE.append(fn)
+    _ENGINES[layer] = fn
     return fn
+
+
+#: LLVM's defaults: the loop vectoriser gives up on a loop that needs more run-time overlap checks between its
+#: arrays than this (8; 128 for a loop marked for vectorisation)
+_LLVM_CHECKS = (("runtime-memory-check-threshold", 8), ("vectorize-memory-check-threshold", 128))
+
+
+@contextlib.contextmanager
+def vector_checks(limit: int = 4096) -> Iterator[None]:
+    """LLVM's limits on run-time overlap checks raised to `limit` while the engine compiles, LLVM's defaults
+    restored after. numba cannot tell LLVM that two arrays (or two rows of one array) do not overlap, so a
+    member loop reading ~50 rows (the plant's RK4: the inverse inertia's 16, the state's 13, ...) needs a
+    check per pair of rows, one comparison each per loop entry (a few hundred cycles against the loop's
+    thousands): above the defaults the loop stayed scalar. Vectorised or not, each lane's arithmetic is the same."""
+    import llvmlite.binding as llvm
+
+    for opt, _ in _LLVM_CHECKS:
+        llvm.set_option("", f"-{opt}={limit}")
+    try:
+        yield
+    finally:
+        for opt, default in _LLVM_CHECKS:
+            llvm.set_option("", f"-{opt}={default}")
 
 
 def supports(kernel: Any, P: np.ndarray, e: np.ndarray) -> bool:
@@ -705,7 +744,23 @@ def run_member_major(scenarios: Any, stacks: Any, kernel: Any, has_nn: bool) -> 
     pk = pack(scenarios, stacks)
     if not supports(kernel, P, pk["e"]):
         return None
-    out = np.zeros((len(scenarios), NOUT))
-    engine()(np.ascontiguousarray(P), np.ascontiguousarray(S0.copy()), pk["e"], pk["times"], pk["shapes"], pk["mt"],
-             pk["gn"], pk["tables"], pk["dt"], pk["sub"], SETTLE_S, DIVERGE_M, out, shared_reference(pk["e"]))
+    run = engine(layer_of(P))
+    if run is None:
+        return None
+    n = len(scenarios)
+    out = np.zeros((n, NOUT))
+    e, shared = pk["e"], shared_reference(pk["e"])
+    cuts = np.linspace(0, n, -(-n // MAX_LANES) + 1).astype(int)  # equal blocks of at most MAX_LANES runs
+    with vector_checks():
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            run(np.ascontiguousarray(P[a:b]), np.ascontiguousarray(S0[a:b]), np.ascontiguousarray(e[a:b]),
+                pk["times"], pk["shapes"], np.ascontiguousarray(pk["mt"][a:b]), np.ascontiguousarray(pk["gn"][a:b]),
+                pk["tables"], pk["dt"], pk["sub"], SETTLE_S, DIVERGE_M, out[a:b], shared)
     return [metrics_from(o, has_nn) for o in out]
+
+
+def layer_of(P: np.ndarray) -> tuple[int, int, int]:
+    """The RBF layer's shape of packed members: (units, grid rows, grid columns)."""
+    pw = int(P[0, _PW])
+    fo = _KO + 4 * pw
+    return pw, int(P[0, fo + 1]), int(P[0, fo + 2])
