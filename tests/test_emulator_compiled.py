@@ -99,7 +99,9 @@ def _stream(seed: int, n: int) -> list[tuple[float, int, list[can.Message]]]:
     return out
 
 
-def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]]) -> tuple:
+def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], loop: bool = False) -> tuple:
+    """`loop`: each period as the real-time loop runs it (`_period`: with the compiled period on the loopback bus,
+    one compiled call for a period whose one frame is a torque command); else drain, tick, step and answer."""
     base = tempfile.mkdtemp(prefix="emc-")
     eb = can.Bus(interface="loopback", channel="c", base_dir=base)
     hb = can.Bus(interface="loopback", channel="c", base_dir=base, backlog=4000)
@@ -110,20 +112,30 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]]) -> 
                             on_event=events.append)
         assert emu._compiled is compiled  # (both paths really run)
         hb.recv_batch(0.0)
-        now, per = 1.0, []
+        assert emu._fused is compiled
+        fused = []
+        if compiled:
+            real = emu.devices.period_compiled
+            emu.devices.period_compiled = lambda *a: (fused.append(1), real(*a))[1]
+        now, per, kk = 1.0, [], 0
         for k, (dt, periods, frames) in enumerate(stream):
             now += dt
             emu._now = now
             for m in frames:
                 hb.send(m)
-            done = emu.drain(now)
-            emu.devices.tick(now, k)
-            emu.advance(periods)
-            emu.send_feedback()
+            if loop:
+                kk += periods
+                done = emu._period(kk, now)
+            else:
+                done = emu.drain(now)
+                emu.devices.tick(now, k)
+                emu._step_and_answer(periods, None)  # (the loops' advance + send_feedback)
             if k % 50 == 0:
                 emu.devices.send_status()
             per.append((done, [(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)], list(emu.plant.state),
                         emu.plant.t, emu.plant.applied, emu.zero_since))
+        if compiled and loop:
+            assert len(fused) > len(stream) // 2  # (most periods really are one compiled call)
         d = emu.devices
         clamp = ({k: v - clamp0[0].get(k, 0) for k, v in DEFAULT_CLAMP_STATS.clamped.items()},
                  {k: v - clamp0[1].get(k, 0) for k, v in DEFAULT_CLAMP_STATS.non_finite.items()})
@@ -138,10 +150,10 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]]) -> 
         shutil.rmtree(base, ignore_errors=True)
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(seed):
+@pytest.mark.parametrize("seed,loop", [(1, False), (2, False), (3, True), (4, True)])
+def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(seed, loop):
     stream = _stream(seed, 1500)
-    py, jit = _run(False, stream), _run(True, stream)
+    py, jit = _run(False, stream, loop), _run(True, stream, loop)
     for k, (a, b) in enumerate(zip(py[0], jit[0])):
         assert a == b, k  # the answers, plant state, time, applied torque, zero-torque clock of every period
     assert py[1:] == jit[1:]
@@ -184,3 +196,38 @@ def test_the_compiled_feedback_encodes_every_value_as_the_python_encoder_does():
     finally:
         eb.shutdown()
         shutil.rmtree(base, ignore_errors=True)
+
+
+def test_a_truth_frame_due_goes_out_with_the_feedback_in_one_send():
+    """With the compiled period the 100 Hz ground-truth frame and the period's four feedback frames are one
+    send_classic_batch (one doorbell); the frames on the bus, and their order, are the Python period's."""
+    from mwov_hil.protocol import GROUND_TRUTH_POSE_ID, WHEEL_FEEDBACK_IDS
+
+    got = {}
+    for compiled in (False, True):
+        base = tempfile.mkdtemp(prefix="emc-")
+        eb = can.Bus(interface="loopback", channel="t", base_dir=base)
+        hb = can.Bus(interface="loopback", channel="t", base_dir=base, backlog=1000)
+        try:
+            emu = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig(compiled_period=compiled))
+            hb.send(can.Message(arbitration_id=HOST_COMMAND_ID, is_extended_id=False,
+                                data=encode_host_command(HostCommand(Command.ENABLE, 0xF, 0))))
+            emu.drain(1.0)
+            hb.recv_batch(0.0)
+            sends: list[list[int]] = []
+            real = emu._send_classic
+            emu._send_classic = lambda frames, sends=sends, real=real: (sends.append([i for i, _ in frames]),
+                                                                        real(frames))
+            for periods in (3, 4, 2, 1, 12, 1):  # steps 3, 7, 9, 10, 22, 23: truth at 10 and 20
+                emu._step_and_answer(periods, None)
+            got[compiled] = ([(m.arbitration_id, bytes(m.data)) for m in hb.recv_batch(0.0)], sends)
+        finally:
+            eb.shutdown()
+            hb.shutdown()
+            shutil.rmtree(base, ignore_errors=True)
+    assert got[True][0] == got[False][0]
+    fb = list(WHEEL_FEEDBACK_IDS)
+    truth = [i for i, _ in got[True][0]].count(GROUND_TRUTH_POSE_ID)
+    assert truth == 2
+    assert got[True][1] == [fb, fb, fb, [GROUND_TRUTH_POSE_ID] + fb, [GROUND_TRUTH_POSE_ID] + fb, fb]
+    assert len(got[False][1]) == 6  # (the Python period: the truth frames went alone, through bus.send)
