@@ -197,3 +197,28 @@ def test_other_argument_types_take_the_python_path_without_compiling() -> None:
     assert d.poll(0.0, 1) == 4 and d.decoder.counters.accepted == 8
     assert d.fused_taken[0] == 0  # type: ignore[attr-defined]
     assert math.isclose(d.wheels[1].angle_rad, -0.1) and struct.calcsize("q") == 8
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_fused_step_equals_the_python_path_over_any_split_into_polls(seed: int) -> None:
+    """As in real time: a stream's frames split into polls of any size (none, part of a cycle, a burst after a
+    stall), several polls a cycle and cycles skipped (overruns)."""
+    rng = random.Random(seed)
+    flat = [f for frames in _stream(seed, 3000) for f in frames]
+    ev_f: list[tuple[str, str]] = []
+    ev_p: list[tuple[str, str]] = []
+    fused, io_f = _drive(True, ev_f)
+    python, io_p = _drive(False, ev_p)
+    at = k = polls = 0
+    while at < len(flat):
+        m = rng.choice((0, 1, 2, 3, 4, 4, 4, 4, 5, 8, 12, 40))
+        io_f.next, io_p.next = flat[at:at + m], flat[at:at + m]
+        at += m
+        assert fused.poll(0.0, k) == python.poll(0.0, k), polls
+        if polls % 5 == 0:
+            assert _state(fused) == _state(python), polls
+        assert ev_f == ev_p, polls
+        k += rng.choice((0, 0, 1, 1, 1, 2, 5))
+        polls += 1
+    assert _state(fused) == _state(python)
+    assert fused.fused_taken[0] > 0.5 * python.decoder.counters.accepted  # type: ignore[attr-defined]
