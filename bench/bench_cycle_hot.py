@@ -133,7 +133,8 @@ def ab(cycles: int) -> None:
     """This checkout's receive, command and cycle record against the way each was before, in one process,
     interleaved cycle by cycle (alternating which goes first): robust to other work on the CPUs, which moves two
     separate processes' figures by more than these changes do. Before: the native drive's poll by its Python path
-    alone (FrameDecoder.decode_pairs, AngleUnwrapper, Plausibility: no compiled feedback step); the command and
+    alone (FrameDecoder.decode_pairs, AngleUnwrapper, Plausibility: no compiled feedback step), FrameIO logging
+    each received frame by its own call (not ProcessRunLogger.can_rx_frames of the receive); the command and
     the cycle record as they are (the same code on both sides: the noise floor). Each pair is checked to have done
     the same."""
     import statistics
@@ -165,6 +166,7 @@ def ab(cycles: int) -> None:
         drive = NativeDrive(io, cfg, 0.001)
         if before:
             drive._rx = None
+            io._log_rx_batch = None
         block = np.zeros((200, nf))
         packed = getattr(log, "cycle_packed", None)
         sides.append((drive, bus, ring, log, memoryview(block.data).cast("B"), before, packed))

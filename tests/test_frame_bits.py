@@ -361,3 +361,55 @@ def test_a_failing_receive_is_counted_and_said_sparingly(tmp_path):
     assert fio.recv_errors == 12 and fio.frames_rx == 0
     assert [level for level, _ in events] == ["error", "error"]
     assert events[0][1].startswith("CAN receive failed (1 so far): ") and "(10 so far)" in events[1][1]
+
+
+def test_frame_io_recv_frames_hands_the_log_a_receive_at_once_with_the_same_records(tmp_path):
+    """With the run log's ProcessRunLogger as sink, FrameIO.recv_frames gives a receive of plain classic frames to
+    `can_rx_frames` in one call: the ring records equal those of the per-frame `can` path (another member, the
+    batch switched off) but their host time, over cycles of plain frames, a tapped one, and other kinds of frame
+    (which take the per-frame path); the counters equal; a sink replaced later is called, not the batch."""
+    from mwov_hil.log.process_logger import F_CAN, T_CAN, ProcessRunLogger
+    from mwov_hil.log.ring import Ring
+
+    base = str(tmp_path)
+    tx = can.Bus(interface="loopback", channel="bl", base_dir=base)
+    buses = [can.Bus(interface="loopback", channel="bl", base_dir=base) for _ in range(2)]
+    rings = [Ring.create() for _ in range(2)]
+    tapped: list[list[int]] = [[], []]
+    try:
+        logs = [ProcessRunLogger(None, r, None) for r in rings]  # type: ignore[arg-type]  # (the put side only)
+        ios = [FrameIO(b, on_frame=lg.can, taps={0x300: lambda m, i=i: tapped[i].append(m.arbitration_id)})
+               for i, (b, lg) in enumerate(zip(buses, logs))]
+        assert ios[0]._log_rx_batch is not None
+        ios[1]._log_rx_batch = None
+        for io_ in ios:
+            assert io_.recv_frames(0.0) == []
+        cycles = [[(0x201 + n, bytes([k, n]) * 3 + b"\x07") for n in range(4)] for k in range(6)]
+        cycles[2].append((0x300, bytes(range(8))))  # tapped: the per-frame path
+        cycles[4].insert(1, (0x1234567, b"\x01"))  # a 29-bit frame (a Message): the per-frame path
+        cycles[5].append((0x202, b""))
+        got: list[list[tuple[int, bytes]]] = [[], []]
+        for frames in cycles:
+            for cid, data in frames:
+                tx.send(can.Message(arbitration_id=cid, data=data, is_extended_id=cid > 0x7FF))
+            for i, io_ in enumerate(ios):
+                got[i] += io_.recv_frames(0.0)
+        calls = []
+        ios[0].on_frame = lambda *a: calls.append(a)  # (as drives/streams.py wraps it)
+        tx.send(can.Message(arbitration_id=0x203, data=bytes(7), is_extended_id=False))
+        assert ios[0].recv_frames(0.0) == [(0x203, bytes(7))] and len(calls) == 1
+        ios[0].on_frame = logs[0].can
+        ios[1].recv_frames(0.0)
+        records = []
+        for r in rings:
+            recs = [F_CAN.unpack_from(r.mm, off) for t, off in r.take() if t == T_CAN]
+            records.append([rec[1:] for rec in recs])  # (but the host time)
+        assert len(records[0]) == sum(len(c) for c in cycles) and records[0] == records[1][:len(records[0])]
+        assert got[0] == got[1] and tapped[0] == tapped[1] == [0x300]
+        c0, c1 = ios[0].counters(), ios[1].counters()
+        assert c0 == c1 and c0["bits"] > 0 and c0["frames_rx"] == len(records[0]) + 1 == len(records[1])
+    finally:
+        for b in (tx, *buses):
+            b.shutdown()
+        for r in rings:
+            r.close()

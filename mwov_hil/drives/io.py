@@ -42,6 +42,7 @@ def _no_frame(t_ns: int, can_id: int, data: bytes, tx: bool, bus_t_ns: int | Non
 
 
 _BITS: dict[tuple[int, bool, bool, bool], int] = {}
+_CLASSIC_BITS: dict[int, int] = {}  # nominal_bits(length, False, False, False) by length
 
 
 def nominal_bits(length: int, extended: bool, fd: bool, brs: bool, bitrate: int = 1_000_000,
@@ -147,6 +148,14 @@ class FrameIO:
             self._raw = None
         ch = getattr(bus, "message_channel", None)
         self._raw_bus = self.bus_name if ch is None else "_".join(str(ch).split())
+        # a log sink that takes a receive's plain classic frames at once (log/process_logger.py
+        # ProcessRunLogger.can_rx_frames, beside its `can`): `recv_frames` hands them over in one call
+        self._log_rx_for = self.on_frame
+        owner = getattr(self.on_frame, "__self__", None)
+        batch = getattr(owner, "can_rx_frames", None)
+        self._log_rx_batch: Callable[[list[Any], str], int] | None = (
+            batch if self._raw is not None and batch is not None and getattr(owner, "can", None) == self.on_frame
+            else None)
 
     def send(self, can_id: int, data: bytes, extended: bool = False) -> bool:
         try:
@@ -240,7 +249,29 @@ class FrameIO:
         if not items:
             return []
         self.frames_rx += len(items)
-        out: list[tuple[int, bytes]] = []
+        batch = self._log_rx_batch
+        if batch is not None and self.on_frame is self._log_rx_for:  # (not when on_frame was replaced since)
+            # the common case, every frame a plain classic tuple for the drive (no tap): the log gets them in one call
+            out = []
+            taps, cbits = self.taps, _CLASSIC_BITS
+            n_bits = 0
+            for it in items:
+                if type(it) is not tuple or it[1] in taps:
+                    break
+                data = it[2]
+                b = cbits.get(len(data))
+                if b is None:
+                    b = cbits[len(data)] = nominal_bits(len(data), False, False, False)
+                n_bits += b
+                out.append((it[1], data))
+            else:
+                try:
+                    self.log_errors += batch(items, self._raw_bus)
+                except Exception:
+                    self.log_errors += len(items)
+                self.bits += n_bits
+                return out
+        out = []
         log, taps, bus, clock, bits = self.on_frame, self.taps, self._raw_bus, time.time_ns, _BITS
         n_bits = 0
         for it in items:

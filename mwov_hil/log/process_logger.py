@@ -73,6 +73,23 @@ class ProcessRunLogger:
         self._put_can(t_ns, can_id, tx, len(data), -1 if bus_t_ns is None else bus_t_ns, data,
                       flags, dlc, len(name), name)
 
+    def can_rx_frames(self, frames: list[tuple[int, int, bytes]], bus: str) -> int:
+        """`can(time.time_ns(), can_id, data, False, stamp, 0, len(data), bus)` for each received plain classic
+        frame (stamp ns, CAN ID, data) of the loopback bus (drives/io.py FrameIO.recv_frames hands a cycle's
+        frames over at once), in order, the stamp as FrameIO gives it: the same records, one call. Returns how
+        many failed (each is skipped, as a failing `can` would be)."""
+        name = self._names.get(bus)
+        if name is None:
+            name = self._names[bus] = bus.encode()
+        put, clock, ln, bad = self._put_can, time.time_ns, len(name), 0
+        for ts, cid, data in frames:
+            try:
+                n = len(data)
+                put(clock(), cid, False, n, int(ts / 1e9 * 1e9) if ts else -1, data, 0, n, ln, name)
+            except Exception:
+                bad += 1
+        return bad
+
     def cycle(self, t_ns: int, values: tuple) -> None:
         self._put_cycle(t_ns, *values)
 
