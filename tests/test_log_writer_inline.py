@@ -280,3 +280,32 @@ def test_analyze_and_export_read_the_one_thread_drains_file_as_the_two_thread_pa
         outs.append((a.stdout.replace(str(p), "RUN").replace(p.name, "RUN"), e.stdout))
     assert outs[0][1] == outs[1][1] and outs[0][1].count("\n") > 4000
     assert outs[0][0] == outs[1][0], "\n".join(outs[0][0].splitlines()[:40])
+
+
+def test_the_rings_take_reads_what_the_loop_reads_across_the_wrap_and_stops_at_an_uncommitted_slot():
+    import struct
+
+    from mwov_hil.log.ring import R
+
+    fmt = struct.Struct("<qd")
+    for limit in (3, 7, 50, 10_000):
+        a = Ring.create(slot_size=64, slots=64)
+        for lap in range(5):  # across the wrap: 5 x 40 records through 64 slots
+            for j in range(40):
+                assert a.put(1 + (lap + j) % 6, fmt, lap * 100 + j, 0.5)
+            if lap == 3:  # a slot whose commit is not there yet (a producer between its payload and its commit)
+                seq = a._w - 10
+                off = 64 + (seq % a.n) * a.slot
+                a.q[off >> 3] = 0
+            got = a.take(limit)
+            ref = a._take_one_by_one(limit)
+            assert got == ref and a._pending == a._r + len(ref)
+            if lap == 3:
+                assert len(got) <= 30
+                a.q[off >> 3] = seq + 1
+            a.release()
+            while a.backlog:  # (the rest, as the writer's next drains would)
+                assert a.take(limit) == a._take_one_by_one(limit)
+                a.release()
+            assert a.q[R] == a._w
+        a.close()

@@ -178,7 +178,39 @@ class Ring:
 
     # -- consumer ---------------------------------------------------------------------------------
     def take(self, limit: int = 10_000) -> list[tuple[int, int]]:
-        """Up to `limit` committed records as (type, payload offset); call `release()` after use."""
+        """Up to `limit` committed records as (type, payload offset); call `release()` after use.
+
+        The slots' commit words and types are read with numpy, each an aligned 8- and 2-byte load as the loop
+        of `_take_one_by_one` does, in the same order (every commit, then the types of the slots it found
+        committed: a type is stored before its commit); the records stop at the first slot not committed."""
+        import numpy as np
+
+        q = self.q
+        w = q[W]
+        r = self._r
+        k = min(w - r, limit)
+        if k <= 0:
+            self._pending = r
+            return []
+        if k < 8:  # (a few records: numpy's set-up costs more than the loop)
+            return self._take_one_by_one(limit)
+        n, slot = self.n, self.slot
+        seq = np.arange(r, r + k, dtype=np.uint64)
+        idx = (seq % np.uint64(n)).astype(np.int64)
+        commits = np.ndarray((n,), dtype="<u8", buffer=self.mm, offset=64, strides=(slot,))
+        types = np.ndarray((n,), dtype="<u2", buffer=self.mm, offset=72, strides=(slot,))
+        try:
+            ok = commits[idx] == seq + np.uint64(1)
+            if not ok.all():
+                k = int(np.argmin(ok))  # the first slot not committed
+                idx = idx[:k]
+            out = list(zip(types[idx].tolist(), (64 + 16 + idx * slot).tolist()))
+        finally:
+            del commits, types  # (no export of the map outlives the call: the ring can close)
+        self._pending = r + k
+        return out
+
+    def _take_one_by_one(self, limit: int) -> list[tuple[int, int]]:
         q, mm = self.q, self.mm
         out: list[tuple[int, int]] = []
         w = q[W]
