@@ -8,6 +8,10 @@ in Python and is passed in: the environment (disturbance torque, inertia factor,
 stage times, from the same `_env` as Plant.step. A plant with state-dependent friction
 (WheelFriction active) steps in Python.
 
+Where delta(t) is 0 at every stage time of a step (no uncertainty, or outside its window) the environment is
+compiled too (`env_stages`: the disturbance's sin is libm's, as math.sin is); inside the window it is Python's
+(the Gaussian's `x ** 2` is libm's pow, which compiled code would not reproduce bit for bit).
+
 `make_plant(cfg, pose0)` gives a CompiledPlant where numba is installed (and MWOV_HIL_PLANT is not
 "python"), else a Plant. The kernel is compiled once into numba's on-disk cache beside this file.
 """
@@ -107,6 +111,31 @@ def rk4(c: np.ndarray, s: np.ndarray, ua: np.ndarray, env: np.ndarray, n: int, h
     s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], s[8], s[9], s[10] = q1, q2, q3, q4, w1, w2, w3, w4, x, y, phi
 
 
+@_njit
+def _env_zero(p: np.ndarray, t: float, env: np.ndarray, j: int) -> None:
+    """Plant._env at t where delta(t) is 0 (outside the uncertainty window, or none), into env[j: j + 3];
+    p = (amplitude, frequency, phase, step, step time, friction, additive, mass gain, friction gain). The
+    disturbance's sin is libm's, as math.sin is (the batched simulator's kernels compute it so too)."""
+    step = p[3] if (p[3] != 0.0 and t >= p[4]) else 0.0  # Disturbance.torque_nm
+    tau = step if p[0] == 0.0 else p[0] * math.sin(p[1] * t + p[2]) + step
+    delta = 0.0
+    env[j] = tau + p[6] * delta
+    env[j + 1] = 1.0 + p[7] * delta
+    env[j + 2] = p[5] * (1.0 + p[8] * delta)
+
+
+@_njit
+def env_stages(p: np.ndarray, t: float, n: int, h: float, env: np.ndarray) -> float:
+    """CompiledPlant._stage's environment (delta 0 at every stage time) into env; returns the time after the step."""
+    hh = 0.5 * h
+    _env_zero(p, t, env, 0)
+    for i in range(n):  # the same stage times as Plant.step computes them
+        _env_zero(p, t + hh, env, 3 + 6 * i)
+        _env_zero(p, t + h, env, 6 + 6 * i)
+        t += h
+    return t
+
+
 class CompiledPlant(Plant):
     """A Plant whose `step` is compiled (module docstring); the same state, bit for bit."""
 
@@ -118,6 +147,15 @@ class CompiledPlant(Plant):
         self._s = np.empty(11)
         self._ua = np.empty(4)
         self._lim_f = float(self._lim)
+        # the environment compiled where delta(t) is 0 (`_stage`): the whole run without uncertainty, else outside
+        # its window (its Gaussian's `x ** 2` is libm's pow, which compiled code would not reproduce bit for bit)
+        dist, unc = cfg.disturbance, cfg.uncertainty
+        self._envp = np.array([dist.amplitude_nm, dist.frequency_rad_s, dist.phase_rad, dist.step_nm, dist.step_at_s,
+                               self._d, unc.additive_nm, unc.mass_gain, unc.friction_gain], dtype=float)
+        none = unc.kind == "none"
+        self._w0 = math.inf if none else float(unc.start_s)  # type: ignore[arg-type]
+        self._w1 = -math.inf if none else float(unc.end_s)  # type: ignore[arg-type]
+        env_stages(self._envp, 0.0, 0, 1e-3, self._env_buf.copy())  # compile (or load) now
         rk4(self._c, self._s.copy(), self._ua, self._env_buf.copy(), 0, 1e-3)  # compile (or load) now
 
     def step(self, u: Any, dt: float) -> None:
@@ -137,9 +175,13 @@ class CompiledPlant(Plant):
         (substeps, substep, the time after the step)."""
         n = self.cfg.substeps
         h = dt / n
+        t = self.t
+        if t > self._w1 or t + 2.0 * dt < self._w0:  # delta is 0 at every stage time (the stage times are in t..t+dt)
+            t = env_stages(self._envp, t, n, h, self._env_buf)
+            self._s[:] = self.state
+            return n, h, t
         hh = 0.5 * h
         env = self._env
-        t = self.t
         e = [*env(t)]
         for _ in range(n):  # the same stage times as Plant.step computes them
             e += env(t + hh)
@@ -180,6 +222,6 @@ def warm() -> bool:
     if not HAVE_COMPILED:
         return True
     try:
-        return os.path.exists(rk4._cache._cache_file._index_path)
+        return all(os.path.exists(k._cache._cache_file._index_path) for k in (rk4, env_stages))
     except AttributeError:  # (numba's cache layout is not public API: assume a compile)
         return False
