@@ -309,3 +309,29 @@ def test_the_rings_take_reads_what_the_loop_reads_across_the_wrap_and_stops_at_a
                 a.release()
             assert a.q[R] == a._w
         a.close()
+
+
+def test_a_split_run_rolls_to_its_next_part_in_the_middle_of_a_drain_and_loses_nothing(tmp_path, lockstep_ring):
+    from mwov_hil.log.parts import SplitPolicy
+
+    ring, ref_ring = _copy(lockstep_ring), _copy(lockstep_ring)
+    kw = dict(mode="hil", config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS,
+              split=SplitPolicy(minutes=0.01))  # a part every 0.6 s of the run: a roll inside one of the drains
+    new = open_run_log(tmp_path / "new", "case2", "nnasmc-robust", inline=True, **kw)
+    while ring.backlog:
+        process_writer.drain(ring, new, 2000)
+        new.pump()
+    new.set_summary({"stopped_by": "end"})
+    s_new = new.close()
+    old = open_run_log(tmp_path / "old", "case2", "nnasmc-robust", idle_s=0.1, **kw)
+    _two_thread_drain(ref_ring, old)
+    old.set_summary({"stopped_by": "end"})
+    s_old = old.close()
+    parts = [sorted(p.glob("*.mcap")) for p in (s_new.path, s_old.path)]
+    assert len(parts[0]) == len(parts[1]) == 2
+    for a_path, b_path in zip(*parts):
+        a, b = _messages(a_path), _messages(b_path)
+        assert len(a) > 1000
+        strip = [m for m in a if m[0] != ch.EVENTS], [m for m in b if m[0] != ch.EVENTS]  # (the writers' own stamps)
+        assert strip[0] == strip[1]
+    assert s_new.counts == s_old.counts

@@ -578,11 +578,10 @@ class RunFile:
         topics = [ch.CAN_TX if x else ch.CAN_RX for x in txb.tolist()]
         return topics, t.tolist(), recs
 
-    @property
-    def put_record(self) -> Callable[[str, int, bytes], None]:
-        """Write a Message record `can_records` built: ``put(topic, log_time, record)`` (only where it gave any)."""
-        assert self._put_rec is not None
-        return self._put_rec
+    def put_record(self, topic: str, log_time: int, record: bytes) -> None:
+        """Write a Message record `can_records` built (only where it gave any), into the current part: a split run
+        rolls to a new writer between two calls."""
+        self._put_rec(topic, log_time, record)  # type: ignore[misc]  # (set wherever can_records builds)
 
     def cycle(self, t_ns: int, values: Sequence[float]) -> None:
         # encoded first: a malformed record raises before any state changes
