@@ -8,11 +8,19 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 # loopback bus's channels (bus/loopback.py) in a private directory of this test session. Each xdist
 # worker gets its own (a worker inherits the environment of the process that started it): two workers
 # must not meet on a channel name or find each other's logs.
+# The channels in memory (/dev/shm), where the bus's own default puts them: a ring mapped from a disk
+# filesystem stalls its writers for milliseconds when the disk is busy (bus/loopback.py `default_base_dir`).
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
-for _var, _prefix in (("MWOV_HIL_LOG_DIR", "mwov-hil-test-logs-"), ("MWOV_CAN_DIR", "mwov-can-test-")):
+_OUR_CAN_DIR: str | None = None
+_SHM = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK | os.X_OK) else None
+for _var, _prefix, _dir in (("MWOV_HIL_LOG_DIR", "mwov-hil-test-logs-", None),
+                            ("MWOV_CAN_DIR", "mwov-can-test-", _SHM)):
     _ours = f"_MWOV_TEST_{_var}"  # set when this file made the directory (not a user's own setting)
     if _var not in os.environ or (_WORKER and os.environ.get(_ours) == os.environ[_var]):
-        os.environ[_var] = os.environ[_ours] = tempfile.mkdtemp(prefix=_prefix + (f"{_WORKER}-" if _WORKER else ""))
+        os.environ[_var] = os.environ[_ours] = tempfile.mkdtemp(
+            prefix=_prefix + (f"{_WORKER}-" if _WORKER else ""), dir=_dir)
+        if _var == "MWOV_CAN_DIR":
+            _OUR_CAN_DIR = os.environ[_var]  # removed when the session ends (the logs' directory stays)
 
 
 # --- hypothesis imported as a library, not assert-rewritten ----------------------------------------------
@@ -261,10 +269,11 @@ def pytest_terminal_summary(terminalreporter):
 
 
 def pytest_sessionfinish(session, exitstatus):
-    if _OUR_LOCKS:
-        import shutil
+    import shutil
 
-        shutil.rmtree(_OUR_LOCKS, ignore_errors=True)
+    for ours in (_OUR_LOCKS, _OUR_CAN_DIR):
+        if ours:
+            shutil.rmtree(ours, ignore_errors=True)
     if _GUARD is None:
         return
     found = [f"  pid {pid}, first seen after {nodeid}: {cmd[:200]}" for pid, nodeid, cmd in _GUARD.leftovers()]
@@ -292,7 +301,7 @@ def can_dir():
     (.../pytest-N/popen-gwK/<test name>/) leaves a two-bus run's channel too little of them."""
     import shutil
 
-    d = tempfile.mkdtemp(prefix="can-")
+    d = tempfile.mkdtemp(prefix="can-", dir=_SHM)
     try:
         yield d
     finally:

@@ -589,6 +589,30 @@ def test_directories_are_private_and_others_are_refused(base, monkeypatch):
     assert str(default_base_dir()) == root
 
 
+def _mount_kind(path: str) -> str | None:
+    with open("/proc/self/mounts") as f:
+        kinds = [fields[2] for fields in (line.split() for line in f) if fields[1] == path]
+    return kinds[-1] if kinds else None
+
+
+def test_the_default_directory_is_in_memory_where_dev_shm_is(monkeypatch):
+    """Without $MWOV_CAN_DIR and $XDG_RUNTIME_DIR the channels go to /dev/shm where it is a memory filesystem, not
+    to /tmp (often a disk: a ring mapped from a disk stalls its writers when the disk is busy)."""
+    from mwov_hil.bus.loopback import _memory_fs, default_base_dir
+
+    monkeypatch.delenv("MWOV_CAN_DIR", raising=False)
+    monkeypatch.delenv("XDG_RUNTIME_DIR", raising=False)
+    uid = os.getuid()
+    if _mount_kind("/dev/shm") in ("tmpfs", "ramfs") and os.access("/dev/shm", os.W_OK):
+        assert default_base_dir() == Path("/dev/shm") / f"mwov-can-{uid}"
+    else:
+        assert default_base_dir() == Path("/tmp") / f"mwov-can-{uid}"
+    assert _memory_fs("/no/such/mount") is False
+    assert _memory_fs("/proc") is False  # a mount point, but not memory-backed storage
+    monkeypatch.setenv("XDG_RUNTIME_DIR", "/no/such/dir")  # a missing runtime directory falls through
+    assert default_base_dir().name == f"mwov-can-{uid}"
+
+
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to make a directory owned by another user")
 def test_a_directory_of_another_user_is_refused(base):
     d = os.path.join(base, "theirs")

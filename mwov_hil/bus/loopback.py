@@ -7,9 +7,10 @@ frame goes from one member's `send` into the channel's shared ring, once, in bin
 
 Design: a wire, not a mesh
   * The channel is a directory `<base>/<channel>/`. `<base>` is `$MWOV_CAN_DIR`, else
-    `$XDG_RUNTIME_DIR/mwov-can`, else `/tmp/mwov-can-<uid>`; it and every channel directory are created
-    with mode 0700 and refused if they are a symlink, belong to another user, or are readable by group
-    or others. Access is file permission: only this user (and root) can join. No TCP, no UDP, no
+    `$XDG_RUNTIME_DIR/mwov-can`, else `/dev/shm/mwov-can-<uid>` (where /dev/shm is a memory filesystem: the
+    ring must not live on a disk, see `default_base_dir`), else `/tmp/mwov-can-<uid>`; it and every channel
+    directory are created with mode 0700 and refused if they are a symlink, belong to another user, or are
+    readable by group or others. Access is file permission: only this user (and root) can join. No TCP, no UDP, no
     multicast, no abstract sockets.
   * The wire is one file, `<channel>/bus`, mapped by every member: a ring of `RING_SLOTS` frames with
     one write sequence. `send` takes the ring's lock (flock), stamps the frame (CLOCK_REALTIME, taken
@@ -118,8 +119,25 @@ IGNORED_OPTIONS = frozenset({"bitrate", "data_bitrate", "timing", "single_handle
                              "poll_interval", "context", "config_context"})
 
 
+def _memory_fs(path: str = "/dev/shm") -> bool:
+    """Whether `path` is a writable tmpfs/ramfs mount point (/proc/self/mounts; False where it is unreadable)."""
+    try:
+        with open("/proc/self/mounts", encoding="utf-8", errors="replace") as f:
+            kinds = [fields[2] for fields in (line.split() for line in f) if len(fields) > 2 and fields[1] == path]
+    except OSError:
+        return False
+    return bool(kinds) and kinds[-1] in ("tmpfs", "ramfs") and os.access(path, os.W_OK | os.X_OK)
+
+
 def default_base_dir() -> Path:
-    """Where channels live: $MWOV_CAN_DIR, else $XDG_RUNTIME_DIR/mwov-can, else /tmp/mwov-can-<uid>."""
+    """Where channels live: $MWOV_CAN_DIR, else $XDG_RUNTIME_DIR/mwov-can, else /dev/shm/mwov-can-<uid> where
+    /dev/shm is a memory filesystem, else /tmp/mwov-can-<uid>.
+
+    Why memory: the ring is a shared mapping written every frame. On a disk filesystem (/tmp often is one) the
+    kernel writes its dirty pages back (the flusher, or anyone's `sync`), and the next store into a cleaned page
+    faults into the filesystem (ext4's page_mkwrite: a journal handle, the file's mtime), which can sleep behind a
+    journal commit while the disk is busy. On tmpfs a store never waits on a disk (bench/bench_ring_stall.py
+    shows both on a host)."""
     env = os.environ.get("MWOV_CAN_DIR")
     if env:
         return Path(env)
@@ -130,6 +148,8 @@ def default_base_dir() -> Path:
                 return Path(xdg) / "mwov-can"
         except OSError:
             pass
+    if _memory_fs():
+        return Path("/dev/shm") / f"mwov-can-{os.getuid()}"
     return Path("/tmp") / f"mwov-can-{os.getuid()}"
 
 
