@@ -157,14 +157,27 @@ def chunk_overhead(samples: int, duration: float, chunk: int, math_: str) -> dic
         eng = compiled.engine_for(kernel, fast)
         out = compiled.np.zeros((chunk, compiled.NOUT))
         z = compiled.np.zeros((0, compiled.TRACE_COLS))
-        mm = None
+        mm = mmx = None
         if math_ == "fast":  # the engine simulate_batch runs for `--math fast` (member-major where it applies)
             from mwov_hil.sim.batch import member_major as mm
 
             if not mm.supports(kernel, P, pk["e"]):
                 mm = None
+        if math_ == "exact":  # and for `--math exact` (member-major where this tree has it and it applies)
+            try:
+                from mwov_hil.sim.batch import member_major_exact as mmx
+            except ImportError:
+                mmx = None
+            if mmx is not None and not (chunk >= mmx.MIN_RUNS and mmx.supports(kernel, P, pk["e"])):
+                mmx = None
         c = time.process_time()
-        if mm is not None:
+        if mmx is not None:
+            with mmx.vector_checks():
+                mmx.engine(int(P[0, mmx._PW]))(
+                    compiled.np.ascontiguousarray(P), compiled.np.ascontiguousarray(S0.copy()), pk["e"], pk["times"],
+                    pk["shapes"], pk["mt"], pk["gn"], pk["tables"], pk["dt"], pk["sub"], compiled.SETTLE_S,
+                    compiled.DIVERGE_M, out, mmx.shared_reference(pk["e"]))
+        elif mm is not None:
             with mm.vector_checks():
                 mm.engine(mm.layer_of(P))(compiled.np.ascontiguousarray(P), compiled.np.ascontiguousarray(S0.copy()),
                                           pk["e"], pk["times"], pk["shapes"], pk["mt"], pk["gn"], pk["tables"],
@@ -376,7 +389,7 @@ def main() -> None:
     dirs: dict[tuple[str, int], Path] = {}
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
-        warm = spec_file(tmp, 4, 0.05, 2)
+        warm = spec_file(tmp, 130, 0.05, 128)  # a chunk of 128: the member-major engines' size too
         for _name, m, tree in variants:  # compile / load every engine once, outside the timing
             command(warm, tmp / "warm", a.workers, m, tree)
         for rnd in range(a.repeat):

@@ -17,7 +17,8 @@ def test_list_names_every_kernel_family(tmp_path):
         return
     rows = [line.split() for line in r.stdout.splitlines()]
     assert [tuple(row + [""])[:2] for row in rows] == tasks()
-    assert {row[0] for row in rows} == {"engine", "engine-fast", "engine-mm", "stack", "cycle", "plant", "native-rx"}
+    assert {row[0] for row in rows} == {"engine", "engine-fast", "engine-mm", "engine-mmx", "stack", "cycle", "plant",
+                                        "native-rx"}
     assert ["engine", "nnasmc-robust"] in rows and ["stack", "nnasmc-robust"] in rows
 
 

@@ -22,9 +22,10 @@ from typing import Callable, Sequence
 
 #: a task: (family, controller name or "") — family "engine" (`sim`/sweeps, --math exact), "engine-fast"
 #: (--math fast, one member at a time), "engine-mm" (--math fast, members in the vector lanes: robust NNASMC's,
-#: sim/batch/member_major.py), "stack" (the HIL loop's whole compiled control step), "cycle" (its compiled
-#: inner controller alone: MWOV_HIL_CONTROL=inner), "plant" (the emulator's RK4), "native-rx" (the native
-#: drive's feedback step)
+#: sim/batch/member_major.py), "engine-mmx" (--math exact, members in the vector lanes: robust NNASMC's chunks of
+#: 64 runs or more, sim/batch/member_major_exact.py), "stack" (the HIL loop's whole compiled control step),
+#: "cycle" (its compiled inner controller alone: MWOV_HIL_CONTROL=inner), "plant" (the emulator's RK4),
+#: "native-rx" (the native drive's feedback step)
 Task = tuple[str, str]
 
 
@@ -42,7 +43,7 @@ def tasks() -> list[Task]:
             continue
         out += [("engine", name), ("engine-fast", name)]
         if name == "nnasmc-robust":
-            out.append(("engine-mm", name))
+            out += [("engine-mm", name), ("engine-mmx", name)]
         if available(name):
             out += [("stack", name), ("cycle", name)]
     out.append(("plant", ""))
@@ -71,6 +72,14 @@ def compile_one(task: Task) -> None:
             run_compiled([sc], stacks, cls.kernel, cls.has_nn, fast=True)
         elif run_member_major([sc], stacks, cls.kernel, cls.has_nn) is None:
             raise ValueError(f"the member-major engine does not take {name!r} on {sc.name}")
+    elif family == "engine-mmx":
+        from mwov_hil.control.batch import BATCH_CONTROLLERS
+        from mwov_hil.scenarios.build import build_stack
+        from mwov_hil.sim.batch.member_major_exact import run_member_major_exact
+
+        cls = BATCH_CONTROLLERS[name]
+        if run_member_major_exact([sc], [build_stack(sc, name)], cls.kernel, cls.has_nn) is None:
+            raise ValueError(f"the member-major exact engine does not take {name!r} on {sc.name}")
     elif family in ("stack", "cycle"):
         from mwov_hil.control.compiled import compile_stack
         from mwov_hil.scenarios.build import build_stack

@@ -23,6 +23,7 @@ from mwov_hil.scenarios.build import build_stack
 from mwov_hil.scenarios.scenario import Scenario
 from mwov_hil.sim.batch.compiled import run_compiled
 from mwov_hil.sim.batch.member_major import run_member_major
+from mwov_hil.sim.batch.member_major_exact import MIN_RUNS, run_member_major_exact
 from mwov_hil.sim.batch.metrics import BatchMetrics
 from mwov_hil.sim.batch.plant import BatchPlant
 from mwov_hil.sim.batch.sensing import BatchSensors
@@ -121,6 +122,9 @@ def simulate_batch(
                 if fast:  # members in the vector lanes where that engine applies (member_major.py)
                     res = run_member_major([scenarios[j] for j in g], [stacks[j] for j in g], kernel,
                                            BATCH_CONTROLLERS[controller].has_nn)
+                elif len(g) >= MIN_RUNS:  # the same, exact (member_major_exact.py): a chunk that pays its compile
+                    res = run_member_major_exact([scenarios[j] for j in g], [stacks[j] for j in g], kernel,
+                                                 BATCH_CONTROLLERS[controller].has_nn)
                 if res is None:
                     res, _ = run_compiled([scenarios[j] for j in g], [stacks[j] for j in g], kernel,
                                           BATCH_CONTROLLERS[controller].has_nn, fast=fast)
