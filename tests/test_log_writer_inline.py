@@ -113,7 +113,7 @@ def lockstep_ring():
 
 # "hil": the wall clock of a real-time run, where the drain's CAN records are built together (RunFile.can_records);
 # "hil-lockstep": the run's own clock, where they go one by one
-@pytest.mark.parametrize("mode", ["hil", "hil-lockstep"])
+@pytest.mark.parametrize("mode", ["hil", pytest.param("hil-lockstep", marks=pytest.mark.slow)])  # (~2 s each)
 def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_thread_path(tmp_path, lockstep_ring,
                                                                                             mode):
     ring, ref_ring = _copy(lockstep_ring), _copy(lockstep_ring)
