@@ -40,6 +40,20 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import Any
+
+
+def _put_cycle(log: Any, k: int, now: int, v: Any, pack: Any) -> None:
+    """One cycle of the realistic mix into a logger (RunLogger or the ring's ProcessRunLogger): 5 CAN frames, the
+    cycle, command and feedback records, truth every 10th cycle."""
+    log.can(now, 0x100, pack(1, 2, 3, 4), True, None, 0, 8, "run-x")
+    for i in range(4):
+        log.can(now, 0x201 + i, pack(k & 0x7FFF, i, 0, 0), False, now, 0, 8, "run-x")
+    log.cycle(now, v)
+    log.wheel_command(now, v[28:32], k)
+    log.wheel_feedback(now, v[8:12], v[12:16], (k, k, k, k), (1, 1, 1, 1), (0, 0, 0, 0))
+    if k % 10 == 0:
+        log.truth(now, v[1], v[2], v[3], v[4])
 
 
 def writer_us(cycles: int) -> float:
@@ -64,14 +78,7 @@ def writer_us(cycles: int) -> float:
             for k in range(block * cycles, (block + 1) * cycles):  # the ring's records, as the drain queues them
                 now = t0 + k * 1_000_000
                 v = cycle_values(k)
-                log.can(now, 0x100, pack(1, 2, 3, 4), True, None, 0, 8, "run-x")
-                for i in range(4):
-                    log.can(now, 0x201 + i, pack(k & 0x7FFF, i, 0, 0), False, now, 0, 8, "run-x")
-                log.cycle(now, v)
-                log.wheel_command(now, v[28:32], k)
-                log.wheel_feedback(now, v[8:12], v[12:16], (k, k, k, k), (1, 1, 1, 1), (0, 0, 0, 0))
-                if k % 10 == 0:
-                    log.truth(now, v[1], v[2], v[3], v[4])
+                _put_cycle(log, k, now, v, pack)
             c0 = time.thread_time()
             n = 0
             while q:
@@ -128,14 +135,7 @@ def writer_drain_us(cycles: int) -> float:
             for k in range(block * cycles, (block + 1) * cycles):
                 now = t0 + k * 1_000_000
                 v = vals[k % 1000]
-                put.can(now, 0x100, pack(1, 2, 3, 4), True, None, 0, 8, "run-x")
-                for i in range(4):
-                    put.can(now, 0x201 + i, pack(k & 0x7FFF, i, 0, 0), False, now, 0, 8, "run-x")
-                put.cycle(now, v)
-                put.wheel_command(now, v[28:32], k)
-                put.wheel_feedback(now, v[8:12], v[12:16], (k, k, k, k), (1, 1, 1, 1), (0, 0, 0, 0))
-                if k % 10 == 0:
-                    put.truth(now, v[1], v[2], v[3], v[4])
+                _put_cycle(put, k, now, v, pack)
             assert ring.dropped == 0, "the ring is too small for --cycles"
             c0 = time.thread_time()
             clock = since = 0.0
@@ -196,14 +196,7 @@ def writer_process_us(seconds: float) -> float:
                     time.sleep(d_s)
                 now = time.time_ns()
                 v = vals[k % 1000]
-                log.can(now, 0x100, pack(1, 2, 3, 4), True, None, 0, 8, "run-x")
-                for i in range(4):
-                    log.can(now, 0x201 + i, pack(k & 0x7FFF, i, 0, 0), False, now, 0, 8, "run-x")
-                log.cycle(now, v)
-                log.wheel_command(now, v[28:32], k)
-                log.wheel_feedback(now, v[8:12], v[12:16], (k, k, k, k), (1, 1, 1, 1), (0, 0, 0, 0))
-                if k % 10 == 0:
-                    log.truth(now, v[1], v[2], v[3], v[4])
+                _put_cycle(log, k, now, v, pack)
             time.sleep(0.1)  # (its last drain of the run)
             used = _proc_cpu_s(log.proc.pid) - c0
             wall = time.perf_counter() - t0

@@ -100,6 +100,25 @@ def _two_thread_drain(ring: Ring, log) -> None:
     ring.release()
 
 
+def _both_ways(tmp_path, ring: Ring, ref_ring: Ring, kw: dict, limit: int = 700, flush_each: bool = True,
+               on_new=None):
+    """The ring drained into the one-thread path (`process_writer.drain`, in drains of `limit` records, the chunk
+    closed after each when `flush_each`), its copy into the two-thread path; both logs closed: (new, old)."""
+    new = open_run_log(tmp_path / "new", "case2", "nnasmc-robust", inline=True, **kw)
+    if on_new is not None:
+        on_new(new)
+    while ring.backlog:
+        process_writer.drain(ring, new, limit)
+        if flush_each:
+            new._next_flush = 0.0  # (the flush interval has passed)
+        new.pump()
+    new.set_summary({"stopped_by": "end"})
+    old = open_run_log(tmp_path / "old", "case2", "nnasmc-robust", idle_s=0.1, **kw)
+    _two_thread_drain(ref_ring, old)
+    old.set_summary({"stopped_by": "end"})
+    return new.close(), old.close()
+
+
 def _messages(path: Path) -> list[tuple[str, int, int, int, bytes]]:
     with open(path, "rb") as f:
         return [(c.topic, m.log_time, m.publish_time, m.sequence, bytes(m.data))
@@ -118,20 +137,13 @@ def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_
                                                                                             mode):
     ring, ref_ring = _copy(lockstep_ring), _copy(lockstep_ring)
     kw = dict(mode=mode, config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS)
-    new = open_run_log(tmp_path / "new", "case2", "nnasmc-robust", inline=True, **kw)
     built = []
-    can_records = new.run_file.can_records
-    new.run_file.can_records = lambda *a: built.append(can_records(*a)) or built[-1]  # type: ignore[method-assign]
-    while ring.backlog:  # in small drains, as the process does, with a chunk closed between some of them
-        process_writer.drain(ring, new, 700)
-        new._next_flush = 0.0  # (the flush interval has passed)
-        new.pump()
-    new.set_summary({"stopped_by": "end"})
-    s_new = new.close()
-    old = open_run_log(tmp_path / "old", "case2", "nnasmc-robust", idle_s=0.1, **kw)
-    _two_thread_drain(ref_ring, old)
-    old.set_summary({"stopped_by": "end"})
-    s_old = old.close()
+
+    def spy(new):  # (which path writes the frames)
+        can_records = new.run_file.can_records
+        new.run_file.can_records = lambda *a: built.append(can_records(*a)) or built[-1]
+
+    s_new, s_old = _both_ways(tmp_path, ring, ref_ring, kw, on_new=spy)  # in small drains, a chunk after each
     assert s_new.error is None and s_old.error is None and s_new.dropped == s_old.dropped == 0
     a, b = _messages(s_new.path), _messages(s_old.path)
     assert s_new.counts == s_old.counts and s_new.counts[ch.CONTROL] >= 990 and len(a) > 8000
@@ -260,16 +272,7 @@ def test_analyze_and_export_read_the_one_thread_drains_file_as_the_two_thread_pa
 
     ring, ref_ring = _copy(lockstep_ring), _copy(lockstep_ring)
     kw = dict(mode="hil", config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS)
-    new = open_run_log(tmp_path / "new", "case2", "nnasmc-robust", inline=True, **kw)
-    while ring.backlog:
-        process_writer.drain(ring, new)
-        new.pump()
-    new.set_summary({"stopped_by": "end"})
-    paths = [new.close().path]
-    old = open_run_log(tmp_path / "old", "case2", "nnasmc-robust", idle_s=0.1, **kw)
-    _two_thread_drain(ref_ring, old)
-    old.set_summary({"stopped_by": "end"})
-    paths.append(old.close().path)
+    paths = [s.path for s in _both_ways(tmp_path, ring, ref_ring, kw, limit=20_000, flush_each=False)]
     outs = []
     for p in paths:
         a = subprocess.run([sys.executable, "-m", "mwov_hil", "analyze", str(p)], capture_output=True, text=True,
@@ -317,16 +320,7 @@ def test_a_split_run_rolls_to_its_next_part_in_the_middle_of_a_drain_and_loses_n
     ring, ref_ring = _copy(lockstep_ring), _copy(lockstep_ring)
     kw = dict(mode="hil", config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS,
               split=SplitPolicy(minutes=0.01))  # a part every 0.6 s of the run: a roll inside one of the drains
-    new = open_run_log(tmp_path / "new", "case2", "nnasmc-robust", inline=True, **kw)
-    while ring.backlog:
-        process_writer.drain(ring, new, 2000)
-        new.pump()
-    new.set_summary({"stopped_by": "end"})
-    s_new = new.close()
-    old = open_run_log(tmp_path / "old", "case2", "nnasmc-robust", idle_s=0.1, **kw)
-    _two_thread_drain(ref_ring, old)
-    old.set_summary({"stopped_by": "end"})
-    s_old = old.close()
+    s_new, s_old = _both_ways(tmp_path, ring, ref_ring, kw, limit=2000, flush_each=False)
     parts = [sorted(p.glob("*.mcap")) for p in (s_new.path, s_old.path)]
     assert len(parts[0]) == len(parts[1]) == 2
     for a_path, b_path in zip(*parts):

@@ -321,16 +321,14 @@ class RunLogger:
                 self._error = f"writer failed: {type(e).__name__}: {e}"
             finally:
                 self._finish(failed)
-            try:
-                atexit.unregister(self._atexit)
-            except Exception:
-                pass
-            assert self._result is not None
-            return self._result
+            return self._closed()
         self._thread.join(timeout_s)
         if self._thread.is_alive():
             return LogSummary(self.path, self._file.messages_written, self.dropped, 0,
                               error=f"writer did not finish within {timeout_s} s")
+        return self._closed()
+
+    def _closed(self) -> LogSummary:
         try:
             atexit.unregister(self._atexit)
         except Exception:
