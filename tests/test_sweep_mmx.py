@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
-from test_batch_equivalence import EXACT
+from test_batch_equivalence import EXACT, _scenarios
 from test_sweep_fast import study
 from test_sweep_mm import ROBUST, _mixed, _same
 
@@ -103,3 +103,24 @@ def test_member_major_exact_in_blocks_of_at_most_max_lanes():
     got = mmx.run_member_major_exact(scs, _stacks(scs), ROBUST.kernel, True)
     assert got is not None
     _same(one, got)
+
+
+@pytest.mark.slow
+@needs_numba
+def test_member_major_exact_on_the_batch_contracts_members():
+    """test_batch_equivalence's drawn members that this engine takes (plant errors, disturbance, uncertainty
+    window, noise, delays, gains, trajectories, durations, a diverging run) against `simulate()` (the batch
+    contract) and the one-member engine's bits."""
+    scs = [sc for sc in _scenarios("nnasmc-robust") if _takes([sc])]
+    assert len(scs) >= 12
+    got = mmx.run_member_major_exact(scs, _stacks(scs), ROBUST.kernel, True)
+    assert got is not None
+    _same(run_compiled(scs, _stacks(scs), ROBUST.kernel, True)[0], got)
+    assert any(m["diverged"] for m in got)
+    for j, sc in enumerate(scs):
+        want = simulate(sc, "nnasmc-robust").metrics
+        for k, w in want.items():
+            if k in EXACT or not isinstance(w, float):
+                assert got[j][k] == w, f"member {j} {k}: sim {w!r}, member-major {got[j][k]!r}"
+            else:
+                assert got[j][k] == pytest.approx(w, rel=1e-9, abs=1e-12), f"member {j} {k}"
