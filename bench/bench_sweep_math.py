@@ -300,16 +300,36 @@ def worst_difference(exact_dir: Path, fast_dir: Path) -> tuple[float, str, int]:
     return worst, where, n
 
 
+def kernel_ab(rounds: int, chunk: int, duration: float) -> None:
+    """The exact kernels alone, one chunk in this process, alternated: the one-member engine (exact1) and what
+    `--math exact` runs (exact: member-major where this tree has it), CPU per member-step, paired per round."""
+    ks: dict[str, list[float]] = {"exact1": [], "exact": []}
+    for _ in range(rounds):
+        for m in ks:
+            ks[m].append(chunk_overhead(chunk, duration, chunk, m)["kernel"])
+    steps = chunk * round(duration * 1000)  # runs of `duration` at 1 ms (none of the study's runs diverges early)
+    us = {m: [v / steps * 1e6 for v in vs] for m, vs in ks.items()}
+    pair = [b / a for a, b in zip(us["exact1"], us["exact"])]
+    print(f"\nExact kernels A/B: one chunk of {chunk} runs of {duration:g} s in this process, {rounds} rounds "
+          "alternated (CPU us per member-step):")
+    for m, vs in us.items():
+        print(f"  {m:6s}: " + " ".join(f"{v:.3f}" for v in vs) + f"; median {statistics.median(vs):.3f}")
+    print("  exact/exact1 per round: " + " ".join(f"{r:.3f}" for r in pair) + f"; median {statistics.median(pair):.3f}")
+
+
 def extras(a: argparse.Namespace, variants: Sequence[tuple[str, str | None, str | None]],
            sizes: Sequence[tuple[int, float]]) -> None:
     """The per-chunk overhead and the fixed cost of a command, part by part."""
     cd = sizes[min(1, len(sizes) - 1)][1]
     print(f"\nPer-chunk overhead: one chunk of {a.chunk} runs of {cd:g} s in one process (CPU s):")
-    for m in ("exact", "fast1", "fast"):  # fast1: the one-member fast engine; fast: what --math fast runs
+    for m in ("exact1", "exact", "fast1", "fast"):  # exact1/fast1: the one-member engines; exact/fast: what the
+        # command runs (member-major where the tree has it and it applies)
         t = chunk_overhead(a.chunk, cd, a.chunk, m)
         over = sum(v for k, v in t.items() if k != "kernel")
         parts = ", ".join(f"{k} {v:.3f}" for k, v in t.items())
-        print(f"  {m:5s}: {parts}; overhead {over:.3f} s = {over / (over + t['kernel']) * 100:.1f} % of the chunk")
+        print(f"  {m:6s}: {parts}; overhead {over:.3f} s = {over / (over + t['kernel']) * 100:.1f} % of the chunk")
+    if a.kernel_ab > 0:
+        kernel_ab(a.kernel_ab, a.chunk, cd)
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td)
         tiny = spec_file(tmp, 2, 0.01, 1)
@@ -359,6 +379,8 @@ def main() -> None:
                     help="the new tree's arithmetics to time (default both)")
     ap.add_argument("--no-old-fast", dest="old_fast", action="store_false",
                     help="without the old tree's --math fast column (a tree from before --math fast has none)")
+    ap.add_argument("--kernel-ab", type=int, default=3, metavar="ROUNDS",
+                    help="rounds of the exact kernels' in-process A/B (one-member vs member-major; 0: none)")
     ap.add_argument("--no-extras", action="store_true", help="the table only (no per-chunk overhead, no fixed cost)")
     ap.add_argument("--extras-only", action="store_true",
                     help="the per-chunk overhead and the fixed cost only (no table, no tolerance; ~2 min)")
