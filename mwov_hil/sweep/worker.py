@@ -58,8 +58,11 @@ def preload(spec: SweepSpec, backend: str = "auto", math: str = "exact") -> None
     import dataclasses
 
     from mwov_hil.sim.batch import simulate_batch
+    from mwov_hil.sim.batch.member_major_exact import MIN_RUNS
 
     d = _design(spec)
+    # as many runs as a chunk takes the member-major exact engine with (so that engine is the one loaded)
+    n = min(spec.chunk, MIN_RUNS) if math == "exact" else 1
     seen: set[str] = set()
     for v in range(len(d.variants)):
         r = d.run(v, 0)
@@ -67,7 +70,7 @@ def preload(spec: SweepSpec, backend: str = "auto", math: str = "exact") -> None
             continue
         seen.add(r.controller)
         sc = dataclasses.replace(d.scenario(r), duration_s=0.01)
-        simulate_batch([sc], r.controller, backend=backend, math=math)
+        simulate_batch([sc] * n, r.controller, backend=backend, math=math)
 
 
 def run_chunk(
