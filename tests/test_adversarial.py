@@ -77,6 +77,26 @@ def _chunk_payload(data: bytes, content: int) -> tuple[int, int]:
     return j + 8, j + 8 + rl
 
 
+def _flip_past_zstd(data: bytes, content: int) -> bytearray:
+    """`data` with one bit flipped in a zstd Chunk's compressed records (at `content`), at the first place from
+    their middle on where they still decompress to the chunk's size but to other bytes."""
+    import zstandard
+
+    (size,) = struct.unpack_from("<Q", data, content + 16)  # after message_start_time, message_end_time
+    a, b = _chunk_payload(data, content)
+    whole = zstandard.ZstdDecompressor().decompress(data[a:b], max_output_size=size)
+    for i in [*range((a + b) // 2, b), *range(a, (a + b) // 2)]:
+        e = bytearray(data)
+        e[i] ^= 0x10
+        try:
+            out = zstandard.ZstdDecompressor().decompress(bytes(e[a:b]), max_output_size=size)
+        except zstandard.ZstdError:
+            continue
+        if len(out) == size and out != whole:
+            return e
+    raise AssertionError("no place in the chunk where a flipped bit still decompresses")
+
+
 def _message_count(path: Path) -> int:
     with open(path, "rb") as f:
         s = make_reader(f).get_summary()
@@ -103,11 +123,11 @@ def files(tmp_path_factory):
     data = good.read_bytes()
     recs = _mcap_records(data)
     f = {"dir": d, "good": good, "good_messages": _message_count(good)}
-    # one bit flipped in the middle of the compressed records of the 6th chunk
+    # one bit flipped in the compressed records of the 6th chunk, where they still decompress: the chunk's CRC
+    # must catch it (a flip zstd itself rejects is another message; which one a place gives depends on the bytes,
+    # and a log's bytes differ from run to run)
     chunk = [r for r in recs if r[0] == 0x06][5]
-    a, b = _chunk_payload(data, chunk[2])
-    e = bytearray(data)
-    e[(a + b) // 2] ^= 0x10
+    e = _flip_past_zstd(data, chunk[2])
     (d / "chunkflip.mcap").write_bytes(bytes(e))
     # one byte flipped in the 'config' Metadata record (the record's framing holds; its text does not)
     meta = [r for r in recs if r[0] == 0x0C]
