@@ -8,17 +8,14 @@ os.environ.setdefault("RERUN_ANALYTICS", "0")
 # loopback bus's channels (bus/loopback.py) in a private directory of this test session. Each xdist
 # worker gets its own (a worker inherits the environment of the process that started it): two workers
 # must not meet on a channel name or find each other's logs.
-# The channels in memory (/dev/shm), where the bus's own default puts them: a ring mapped from a disk
-# filesystem stalls its writers for milliseconds when the disk is busy (bus/loopback.py `default_base_dir`).
+# The channels stay in the temporary directory, not /dev/shm where the bus's own default puts them: tests count
+# what a run leaves in /dev/shm, and some give a run a private, empty /dev/shm.
 _WORKER = os.environ.get("PYTEST_XDIST_WORKER", "")
 _OUR_CAN_DIR: str | None = None
-_SHM = "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK | os.X_OK) else None
-for _var, _prefix, _dir in (("MWOV_HIL_LOG_DIR", "mwov-hil-test-logs-", None),
-                            ("MWOV_CAN_DIR", "mwov-can-test-", _SHM)):
+for _var, _prefix in (("MWOV_HIL_LOG_DIR", "mwov-hil-test-logs-"), ("MWOV_CAN_DIR", "mwov-can-test-")):
     _ours = f"_MWOV_TEST_{_var}"  # set when this file made the directory (not a user's own setting)
     if _var not in os.environ or (_WORKER and os.environ.get(_ours) == os.environ[_var]):
-        os.environ[_var] = os.environ[_ours] = tempfile.mkdtemp(
-            prefix=_prefix + (f"{_WORKER}-" if _WORKER else ""), dir=_dir)
+        os.environ[_var] = os.environ[_ours] = tempfile.mkdtemp(prefix=_prefix + (f"{_WORKER}-" if _WORKER else ""))
         if _var == "MWOV_CAN_DIR":
             _OUR_CAN_DIR = os.environ[_var]  # removed when the session ends (the logs' directory stays)
 
@@ -301,7 +298,7 @@ def can_dir():
     (.../pytest-N/popen-gwK/<test name>/) leaves a two-bus run's channel too little of them."""
     import shutil
 
-    d = tempfile.mkdtemp(prefix="can-", dir=_SHM)
+    d = tempfile.mkdtemp(prefix="can-")
     try:
         yield d
     finally:
