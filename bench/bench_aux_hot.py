@@ -290,17 +290,22 @@ class _EmuRig:
         self.counter = RollingCounter()
         self.k = 0
 
-    def block(self, cycles: int) -> dict[str, float]:
-        """Mean thread CPU (us) of each stage of `cycles` periods."""
+    def _command(self) -> float:
+        """Send the host's next torque command, as the controller would, and return the emulator's `now` for it."""
         from mwov_hil.protocol import WHEEL_TORQUE_CMD_ID, TorqueCommand, encode_torque_command
 
-        emu, host, clock = self.emu, self.host, time.thread_time_ns
+        self.host.send_classic(WHEEL_TORQUE_CMD_ID,
+                               encode_torque_command(TorqueCommand((0.1, 0.2, -0.1, 0.05), self.counter.next())))
+        now = time.perf_counter()
+        self.emu._now = now
+        return now
+
+    def block(self, cycles: int) -> dict[str, float]:
+        """Mean thread CPU (us) of each stage of `cycles` periods."""
+        emu, clock = self.emu, time.thread_time_ns
         sums = [0, 0, 0, 0]
         for _ in range(cycles):
-            host.send_classic(WHEEL_TORQUE_CMD_ID,
-                              encode_torque_command(TorqueCommand((0.1, 0.2, -0.1, 0.05), self.counter.next())))
-            now = time.perf_counter()
-            emu._now = now
+            now = self._command()
             t0 = clock()
             emu.drain(now)
             t1 = clock()
@@ -315,27 +320,22 @@ class _EmuRig:
             sums[2] += t3 - t2
             sums[3] += t4 - t3
             self.k += 1
-            host.recv_frames(0.0)
+            self.host.recv_frames(0.0)
         if emu.devices.rx_rejected:
             raise SystemExit(f"emulator rejected {emu.devices.rx_rejected} commands")
         return {n: v / cycles / 1e3 for n, v in zip(self.STAGES, sums)}
 
     def loop_block(self, cycles: int) -> float:
         """Mean thread CPU (us) of `cycles` periods as the real-time loop runs them (`_period`)."""
-        from mwov_hil.protocol import WHEEL_TORQUE_CMD_ID, TorqueCommand, encode_torque_command
-
-        emu, host, clock = self.emu, self.host, time.thread_time_ns
+        emu, clock = self.emu, time.thread_time_ns
         total = 0
         for _ in range(cycles):
-            host.send_classic(WHEEL_TORQUE_CMD_ID,
-                              encode_torque_command(TorqueCommand((0.1, 0.2, -0.1, 0.05), self.counter.next())))
-            now = time.perf_counter()
-            emu._now = now
+            now = self._command()
             t0 = clock()
             emu._period(self.k, now)
             total += clock() - t0
             self.k += 1
-            host.recv_frames(0.0)
+            self.host.recv_frames(0.0)
         if emu.devices.rx_rejected:
             raise SystemExit(f"emulator rejected {emu.devices.rx_rejected} commands")
         return total / cycles / 1e3
