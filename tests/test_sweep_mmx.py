@@ -85,20 +85,19 @@ def test_member_major_exact_is_sims_scalar_run():
                 assert got[j][k] == pytest.approx(w, rel=1e-9, abs=1e-12), f"run {j} {k}"
 
 
-@pytest.mark.slow
-@needs_numba
-def test_member_major_exact_with_plant_substeps():
-    scs = [dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, substeps=3)) for sc in study(9, 1.0, seed=2)]
-    one, _ = run_compiled(scs, _stacks(scs), ROBUST.kernel, True)
-    got = mmx.run_member_major_exact(scs, _stacks(scs), ROBUST.kernel, True)
-    assert got is not None
-    _same(one, got)
+def _substeps_3():
+    return [dataclasses.replace(sc, plant=dataclasses.replace(sc.plant, substeps=3)) for sc in study(9, 1.0, seed=2)]
+
+
+def _three_blocks():
+    return study(mmx.MAX_LANES * 2 + 44, 0.3, seed=4)  # three blocks of 100
 
 
 @pytest.mark.slow
 @needs_numba
-def test_member_major_exact_in_blocks_of_at_most_max_lanes():
-    scs = study(mmx.MAX_LANES * 2 + 44, 0.3, seed=4)  # three blocks of 100
+@pytest.mark.parametrize("scenarios", [_substeps_3, _three_blocks], ids=["plant-substeps", "blocks-of-max-lanes"])
+def test_member_major_exact_gives_the_one_run_engines_bits(scenarios):
+    scs = scenarios()
     one, _ = run_compiled(scs, _stacks(scs), ROBUST.kernel, True)
     got = mmx.run_member_major_exact(scs, _stacks(scs), ROBUST.kernel, True)
     assert got is not None
