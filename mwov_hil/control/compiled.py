@@ -256,11 +256,18 @@ def warm(name: str) -> bool:
     if kernel is None:
         return False
     try:
-        _, path = _cycle_fn(kernel.step, whole_stack())
+        fn, _ = _cycle_fn(kernel.step, whole_stack())
     except OSError:
         return False
-    cache = path.parent / "__pycache__"
-    return any(cache.glob(f"{path.stem}.cycle-*.nbi"))
+    from mwov_hil.control.wnorm import KERNELS
+
+    # numba's own index file for each kernel the loop calls (where NUMBA_CACHE_DIR puts it, if set):
+    # the cycle, and |W| of the cycle row where it is compiled
+    kernels = [fn] + ([KERNELS[kernel.w_norm]] if kernel.w_norm in KERNELS else [])
+    try:
+        return all(os.path.exists(k._cache._cache_file._index_path) for k in kernels)
+    except AttributeError:  # (numba's cache layout is not public API: assume a compile)
+        return False
 
 
 class CompiledInner(InnerController):
@@ -301,8 +308,11 @@ class CompiledInner(InnerController):
         self._w_norm_fn = COMPILED.get(kernel.w_norm, kernel.w_norm)
         if eager:
             self.run(self._cycle, self._buf.copy())  # compile (or load) now, not in the first 1 ms cycle
-            if self._w_norm_fn is not None:
-                self._w_norm_fn(self._p, self._st)  # (the same: loaded, or compiled once, before the run)
+        if self._w_norm_fn is not None:
+            # |W| is its own kernel, called by the cycle row whether the whole stack is compiled or not
+            # (eager False): loaded, or compiled once, now; a first run after an install that met it in
+            # the first 1 ms cycle spent ~2 s there and the drivers stopped on their command timeout
+            self._w_norm_fn(self._p, self._st)
         self._active = False
         self._frozen = False
         self.s = list(scalar.s)

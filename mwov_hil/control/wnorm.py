@@ -14,7 +14,7 @@ Without numba `COMPILED` is empty and the Python function stays in use.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -47,3 +47,5 @@ def ripple_w_norm(p: Arr, st: Arr) -> float:
 #: a kernel's Python `w_norm` -> its compiled twin (empty without numba)
 COMPILED: dict[Callable[[Arr, Arr], float], Callable[[Arr, Arr], float]] = (
     {nnasmc_ripple._w_norm: ripple_w_norm} if HAVE_NUMBA else {})
+#: a kernel's Python `w_norm` -> the numba dispatcher behind its twin (for a look at numba's cache)
+KERNELS: dict[Callable[[Arr, Arr], float], Any] = {nnasmc_ripple._w_norm: _ripple_w_norm_k} if HAVE_NUMBA else {}

@@ -105,8 +105,8 @@ def compile_control(stack: ControlStack, on_event: Callable[[str, str], None] | 
     from mwov_hil.control import compiled
 
     name = stack.inner.name
-    if not compiled.available(name):
-        return
+    if stack.compiled is not None or isinstance(stack.inner, compiled.CompiledInner) or not compiled.available(name):
+        return  # (already compiled: a stack built before the node, as `run` does, comes here twice)
     if on_event is not None and not compiled.warm(name):
         from mwov_hil.control.batch.jit import cache_dir
 
