@@ -1,11 +1,12 @@
-"""The batched simulator's exactness rests on these: numpy's and the kernels' elementary functions
-give Python's `math` results bit for bit (or we replicate Python's algorithm)."""
+"""The batched simulator's exactness rests on these: the elementary functions of the exact paths (libm.py's,
+numpy's sqrt) and the kernels' give Python's `math` results bit for bit (or we replicate Python's algorithm)."""
 
 import math
 
 import numpy as np
 import pytest
 
+from mwov_hil import libm
 from mwov_hil.control.batch import jit
 from mwov_hil.control.batch.pymath import py_clamp, py_hypot, py_sgn, py_tanh
 
@@ -14,22 +15,45 @@ X = np.concatenate([RNG.uniform(-40, 40, 40_000), RNG.normal(0, 1e-3, 20_000), R
                     np.array([0.0, -0.0, 1.0, -1.0, 22.0, -22.0, 21.999999999999996, 2.0**-55, -(2.0**-56), 1e-300])])
 
 
-@pytest.mark.parametrize("np_fn,py_fn", [(np.sin, math.sin), (np.cos, math.cos), (np.exp, math.exp),
-                                         (np.expm1, math.expm1), (np.sqrt, lambda v: math.sqrt(v))])
-def test_numpy_libm_functions_equal_math(np_fn, py_fn):
-    x = np.abs(X) if np_fn is np.sqrt else X
-    got = np_fn(x)
+@pytest.mark.parametrize("fn,py_fn", [(libm.sin, math.sin), (libm.cos, math.cos), (libm.exp, math.exp),
+                                      (libm.expm1, math.expm1), (np.sqrt, lambda v: math.sqrt(v))])
+def test_elementwise_functions_equal_math(fn, py_fn):
+    x = np.abs(X) if fn is np.sqrt else X
+    got = fn(x)
     want = np.array([py_fn(v) for v in x])
     bad = np.flatnonzero(got != want)
-    assert bad.size == 0, (f"numpy's {np_fn.__name__} differs from math's on this platform for {bad.size} values "
+    assert bad.size == 0, (f"{fn.__name__} differs from math's on this platform for {bad.size} values "
                            f"(e.g. x = {x[bad[0]]!r}); the batched simulator is then not bit-exact")
 
 
 def test_arctan2_and_log_equal_math():
     y = RNG.uniform(-2, 2, X.size)
-    assert np.array_equal(np.arctan2(y, X), np.array([math.atan2(a, b) for a, b in zip(y, X)]))
+    assert np.array_equal(libm.arctan2(y, X), np.array([math.atan2(a, b) for a, b in zip(y, X)]))
     p = np.abs(X) + 1e-9
-    assert np.array_equal(np.log(p), np.array([math.log(v) for v in p]))
+    assert np.array_equal(libm.log(p), np.array([math.log(v) for v in p]))
+    assert libm.log(np.array([0.0]))[0] == -np.inf and np.isnan(libm.log(np.array([-1.0]))[0])
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["libm-loop-compiled", "libm-loop-python"])
+def test_libm_loops_equal_math_where_numpy_is_not_used(monkeypatch, compiled):
+    """The loops libm.py takes where numpy's own function is not libm's (AVX-512): run here whatever numpy is,
+    compiled (numba) and element by element (no numba); in place (`out` the argument) and into a new array."""
+    if compiled and not libm._LOOPS:
+        pytest.skip("numba is not installed: no compiled loop")
+    monkeypatch.setattr(libm, "_NUMPY_IS_LIBM", dict.fromkeys(libm._NUMPY, False))
+    if not compiled:
+        monkeypatch.setattr(libm, "_LOOPS", {})
+    x = X.reshape(-1, 2)[:, ::-1]  # (not contiguous)
+    for fn, py_fn in ((libm.exp, math.exp), (libm.expm1, math.expm1), (libm.sin, math.sin), (libm.cos, math.cos)):
+        want = np.array([[py_fn(v) for v in row] for row in x])
+        assert np.array_equal(fn(x), want), fn.__name__
+        buf = np.array(x)
+        assert fn(buf, out=buf) is buf and np.array_equal(buf, want), fn.__name__
+    y = RNG.uniform(-2, 2, x.shape)
+    want = np.array([[math.atan2(a, b) for a, b in zip(r, s)] for r, s in zip(y, x)])
+    assert np.array_equal(libm.arctan2(y, x), want)
+    p = np.abs(x) + 1e-9
+    assert np.array_equal(libm.log(p), np.array([[math.log(v) for v in row] for row in p]))
 
 
 def test_py_hypot_is_pythons_hypot():

@@ -25,14 +25,16 @@ ALLOWED: dict[str, set[str]] = {
     "mwov_hil": set(),  # the package root: __version__ only
     "mwov_hil.__main__": {"mwov_hil.cli"},
     "mwov_hil.errors": set(),
+    # elementwise exp, log, sin, cos, atan2 with libm's bits (numpy's own SIMD ones differ on some CPUs)
+    "mwov_hil.libm": set(),
     # the cycle record layout (CYCLE_FIELDS): the contract between the loop, the log and the metrics
     "mwov_hil.records": set(),
     # the file-system rules every command shares: regular input files, safe outputs, anonymous shared memory
     "mwov_hil.fs": {"mwov_hil.errors"},
-    "mwov_hil.model": {"mwov_hil.errors"},
-    "mwov_hil.trajectories": {"mwov_hil.errors", "mwov_hil.fs"},
+    "mwov_hil.model": {"mwov_hil.errors", "mwov_hil.libm"},
+    "mwov_hil.trajectories": {"mwov_hil.errors", "mwov_hil.fs", "mwov_hil.libm"},
     "mwov_hil.realtime": {"mwov_hil.errors", "mwov_hil.fs"},
-    "mwov_hil.control": {"mwov_hil.model", "mwov_hil.trajectories", "mwov_hil.errors"},
+    "mwov_hil.control": {"mwov_hil.model", "mwov_hil.trajectories", "mwov_hil.errors", "mwov_hil.libm"},
     "mwov_hil.protocol": {"firmware_proto"},
     "mwov_hil.drives": {"mwov_hil.protocol", "mwov_hil.model", "mwov_hil.errors", "mwov_hil.fs"},
     "mwov_hil.bus": {"mwov_hil.errors"},
@@ -68,6 +70,7 @@ ALLOWED: dict[str, set[str]] = {
     # sim/batch: the references' parameters for the compiled kernels; sim/study.py (the study as a library
     # object) senses through a drive kind's wire (drives) and writes one MCAP per run (log; log never imports sim)
     "mwov_hil.sim": {
+        "mwov_hil.libm",
         "mwov_hil.model",
         "mwov_hil.scenarios",
         "mwov_hil.control",

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+import mwov_hil.libm as libm
+
 
 class RBFLayer:
     def __init__(self, centres: np.ndarray, width: float | np.ndarray, rows: int, bias: bool = False) -> None:
@@ -41,5 +43,5 @@ class RBFLayer:
         """h for the inputs currently in `self.xa`. Returns `self.h` (rows x width)."""
         np.matmul(self.xa, self.k, out=self.h)
         # Rounding can make a distance slightly negative (h a hair above 1): harmless, so no clamp.
-        np.exp(self.h, out=self.h)
+        libm.exp(self.h, out=self.h)  # (libm's exp, as the compiled kernels': numpy's differs on AVX-512)
         return self.h

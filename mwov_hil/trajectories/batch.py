@@ -14,6 +14,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+import mwov_hil.libm as libm
 from mwov_hil.trajectories.base import Trajectory
 from mwov_hil.trajectories.circle_spin import CircleSpin
 from mwov_hil.trajectories.lemniscate import Lemniscate
@@ -24,23 +25,23 @@ Arr = np.ndarray
 
 def _lemniscate(p: dict[str, Arr], t: float) -> list[Any]:
     ax, ay, w, phi = p["ax"], p["ay"], p["w"], p["phi"]
-    s1, c1 = np.sin(w * t), np.cos(w * t)
-    s2, c2 = np.sin(2 * w * t), np.cos(2 * w * t)
+    s1, c1 = libm.sin(w * t), libm.cos(w * t)
+    s2, c2 = libm.sin(2 * w * t), libm.cos(2 * w * t)
     return [ax * s1, ay * s2, phi, ax * w * c1, 2 * ay * w * c2, 0.0, -ax * w * w * s1, -4 * ay * w * w * s2, 0.0]
 
 
 def _s_curve(p: dict[str, Arr], t: float) -> list[Any]:
     v, phi = p["v"], p["phi"]
     x = v * t
-    y = np.sin(0.5 * x) + 0.5 * x + 1.0
-    dy = (0.5 * np.cos(0.5 * x) + 0.5) * v
-    ddy = -0.25 * np.sin(0.5 * x) * v * v
+    y = libm.sin(0.5 * x) + 0.5 * x + 1.0
+    dy = (0.5 * libm.cos(0.5 * x) + 0.5) * v
+    ddy = -0.25 * libm.sin(0.5 * x) * v * v
     return [x, y, phi, v, dy, 0.0, 0.0, ddy, 0.0]
 
 
 def _circle_spin(p: dict[str, Arr], t: float) -> list[Any]:
     r, w, pr = p["r"], p["w"], p["pr"]
-    s, c = np.sin(w * t), np.cos(w * t)
+    s, c = libm.sin(w * t), libm.cos(w * t)
     return [r * s, r * (1.0 - c), pr * t, r * w * c, r * w * s, pr, -r * w * w * s, r * w * w * c, 0.0]
 
 

@@ -12,6 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from mwov_hil.control.base import InnerController
+import mwov_hil.libm as libm
 from mwov_hil.control.batch.base import Arr, BatchInner, matvec4, register
 from mwov_hil.control.batch.jit import (
     Kernel,
@@ -73,7 +74,7 @@ class BatchNNASMC(BatchInner):
             xa[:, :, 3] = qdot.T
             xa[:, :, 4] = 1.0
             xa[:, :, 5] = (s * s + sd * sd + q * q + qdot * qdot).T
-            h = np.exp(np.matmul(xa.reshape(4 * n, 6), self.k)).reshape(n, 4, -1)
+            h = libm.exp(np.matmul(xa.reshape(4 * n, 6), self.k)).reshape(n, 4, -1)
             f = np.vecdot(self.w, h)  # (N, 4): row i of W against wheel i's h
             dw = h * (self.dt * self.gamma * s).T[:, :, None]  # eq (21), explicit Euler
         else:
@@ -85,7 +86,7 @@ class BatchNNASMC(BatchInner):
             xa[:, :16] = x.T
             xa[:, 16] = 1.0
             xa[:, 17] = acc
-            hj = np.exp(np.matmul(xa, self.k))  # (N, 7)
+            hj = libm.exp(np.matmul(xa, self.k))  # (N, 7)
             h = hj[:, None, :]
             f = np.matmul(self.w, hj[:, :, None])[:, :, 0]
             dw = (self.dt * self.gamma * s).T[:, :, None] * h

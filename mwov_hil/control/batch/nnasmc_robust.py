@@ -10,6 +10,7 @@ import numpy as np
 
 from mwov_hil.control.base import InnerController
 from mwov_hil.control.batch.base import Arr, BatchInner, matvec4, member_first, register
+import mwov_hil.libm as libm
 from mwov_hil.control.batch.fastmath import fexp_into, ftanh_into
 from mwov_hil.control.batch.jit import Kernel, fma, jit, matmul_mode, rows, vecdot_mode
 from mwov_hil.control.batch.jit import matvec4 as matvec4_k
@@ -57,7 +58,7 @@ class BatchRobustNNASMC(BatchInner):
         xa[:, :, 1] = z1.T
         xa[:, :, 2] = 1.0
         xa[:, :, 3] = (z0 * z0 + z1 * z1).T
-        h = np.exp(np.matmul(xa.reshape(4 * n, 4), self.k)).reshape(n, 4, -1)  # 9 RBFs + bias
+        h = libm.exp(np.matmul(xa.reshape(4 * n, 4), self.k)).reshape(n, 4, -1)  # 9 RBFs + bias
         self.h = h
         f = np.vecdot(self.w, h).T  # (4, N)
         # sigma-modification, explicit Euler:  W_i += dt * gamma * (h_i s_i - sigma W_i)

@@ -6,6 +6,7 @@ from typing import Sequence
 
 import numpy as np
 
+import mwov_hil.libm as libm
 from mwov_hil.control.batch.base import Arr, Batched
 from mwov_hil.model.kinematics import Odometry
 
@@ -36,9 +37,9 @@ class BatchOdometry(Batched):
         half = 0.5 * dphi
         with np.errstate(invalid="ignore", divide="ignore"):
             # sinc(half); the series below 1e-4 rad where the quotient loses digits
-            kk = np.where(np.abs(half) < 1e-4, 1.0 - half * half / 6.0, np.sin(half) / half)
+            kk = np.where(np.abs(half) < 1e-4, 1.0 - half * half / 6.0, libm.sin(half) / half)
         mid = self.phi + half
-        c, s = kk * np.cos(mid), kk * np.sin(mid)
+        c, s = kk * libm.cos(mid), kk * libm.sin(mid)
         self.x = self.x + (c * dx_b - s * dy_b)
         self.y = self.y + (s * dx_b + c * dy_b)
         self.phi = self.phi + dphi

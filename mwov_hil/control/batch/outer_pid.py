@@ -6,6 +6,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+import mwov_hil.libm as libm
 from mwov_hil.control.batch.base import Arr, Batched
 from mwov_hil.control.batch.pymath import py_hypot, wrap_angle
 from mwov_hil.control.outer_pid import OuterPID
@@ -53,7 +54,7 @@ class BatchOuterPID(Batched):
         I2 = np.where(~sat_w & (np.abs(ep) < iz), np.maximum(-im, np.minimum(im, I2 + ep * dt)), I2)
         self.integ = np.stack([I0, I1, I2])
         phi = pose[2]
-        c, s = np.cos(phi), np.sin(phi)
+        c, s = libm.cos(phi), libm.sin(phi)
         bx, by, bw = c * c0 + s * c1, -s * c0 + c * c1, c2
         # feed-forward body acceleration: Rot(-phi) r'' - phi' S v_b
         abx = c * ax + s * ay + bw * by

@@ -2,16 +2,16 @@
 
 The batched simulator promises that member j equals the single-run simulation to 1e-9 in every
 metric. We get there by doing the same IEEE operations in the same order, so members are in fact
-bit-identical on this platform. Numpy's sin, cos, exp, expm1, log, sqrt and arctan2 call the same
-libm as Python's `math` on x86-64 without AVX-512 (checked by tests/test_batch_pymath.py), but two
-functions differ:
+bit-identical on this platform. Numpy's sqrt is IEEE's; its sin, cos, exp, expm1, log and arctan2 are
+libm's on x86-64 without AVX-512, and differ from it with AVX-512, so the exact paths call libm.py's
+(libm's bits on every machine; tests/test_batch_pymath.py). Two more functions differ:
 
 - `math.hypot` is CPython's own correctly rounded `vector_norm` (Modules/mathmodule.c), not libm's
   hypot; `np.hypot` differs in ~0.5 % of cases by one ulp. `py_hypot` is the same algorithm: scaled
   squares as exact double-length products (Dekker's split gives the exact product error that
   CPython obtains with fma), a compensated sum and one differential correction.
 - `math.tanh` is glibc's (fdlibm's s_tanh.c, built on expm1); numpy has its own tanh. `py_tanh`
-  is fdlibm's formula on np.expm1.
+  is fdlibm's formula on libm's expm1.
 
 The sliding-mode `sgn` and the clamps are written out as Python's comparisons are, including the
 sign of zero.
@@ -20,6 +20,8 @@ sign of zero.
 from __future__ import annotations
 
 import numpy as np
+
+import mwov_hil.libm as libm
 
 _SPLIT = 134217729.0  # Veltkamp constant 2**27 + 1
 
@@ -69,7 +71,7 @@ def py_tanh(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     ax = np.abs(x)
     with np.errstate(all="ignore"):
-        t = np.expm1(np.where(ax >= 1.0, 2.0 * ax, -2.0 * ax))
+        t = libm.expm1(np.where(ax >= 1.0, 2.0 * ax, -2.0 * ax))
         z = np.where(ax >= 1.0, 1.0 - 2.0 / (t + 2.0), -t / (t + 2.0))
         z = np.where(ax >= 22.0, 1.0 - 1e-300, z)
         z = np.where(x < 0, -z, z)
@@ -89,4 +91,4 @@ def py_clamp(v: np.ndarray, lo: np.ndarray | float, hi: np.ndarray | float) -> n
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
     """model.kinematics.wrap_angle: atan2(sin a, cos a), to (-pi, pi]."""
-    return np.arctan2(np.sin(a), np.cos(a))
+    return libm.arctan2(libm.sin(a), libm.cos(a))

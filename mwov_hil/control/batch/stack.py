@@ -11,6 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
+import mwov_hil.libm as libm
 from mwov_hil.control.batch import make_batch_inner
 from mwov_hil.control.batch.base import Arr, Batched
 from mwov_hil.control.batch.odometry import BatchOdometry
@@ -63,7 +64,7 @@ class BatchStack(Batched):
         w1, w2, w3, w4 = qdot
         r4 = self.r4
         bx, by = r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4)
-        c, s = np.cos(pose[2]), np.sin(pose[2])
+        c, s = libm.cos(pose[2]), libm.sin(pose[2])
         vel_w = (c * bx - s * by, s * bx + c * by, self.r4k * (-w1 - w2 + w3 + w4))
         ref = self.ref.sample(k, t)
         self.r = ref

@@ -12,6 +12,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+import mwov_hil.libm as libm
 from mwov_hil.control.batch.base import Arr, Batched, shared_matrix
 from mwov_hil.control.batch.pymath import py_clamp, py_tanh
 from mwov_hil.model.plant import Plant, PlantConfig
@@ -99,9 +100,9 @@ class BatchPlant(Batched):
         delta = self.delta(t)
         if self.any_step:  # Disturbance.torque_nm: A sin(w t + phase) + step, or the step alone when A = 0
             step = np.where((self.step_nm != 0.0) & (t >= self.step_at), self.step_nm, 0.0)
-            tau = np.where(self.amp_zero, step, self.amp * np.sin(self.freq * t + self.phase) + step)
+            tau = np.where(self.amp_zero, step, self.amp * libm.sin(self.freq * t + self.phase) + step)
         else:
-            tau = np.where(self.amp_zero, 0.0, self.amp * np.sin(self.freq * t + self.phase))
+            tau = np.where(self.amp_zero, 0.0, self.amp * libm.sin(self.freq * t + self.phase))
         return (
             tau + self.u_additive_nm * delta,
             1.0 + self.u_mass_gain * delta,
@@ -114,7 +115,7 @@ class BatchPlant(Batched):
             return None
         half = 0.5 * math.pi
         ph = np.array([i * half for i in range(4)])[:, None]
-        return self.fc * py_tanh(w * self.f_inv) + self.f_ar * np.sin(self.f_n * q + ph)
+        return self.fc * py_tanh(w * self.f_inv) + self.f_ar * libm.sin(self.f_n * q + ph)
 
     def _acc(self, w: Arr, u: Arr, env: tuple[Any, Any, Any], ts: Arr | None = None) -> Arr:
         """Wheel accelerations q'' of eq (4), (4, N); ts the state-dependent torques (or None)."""
@@ -145,7 +146,7 @@ class BatchPlant(Batched):
         r4 = self.r4
         vx = r4 * (-w1 + w2 - w3 + w4)
         vy = r4 * (w1 + w2 + w3 + w4)
-        c, s = np.cos(phi), np.sin(phi)
+        c, s = libm.cos(phi), libm.sin(phi)
         return c * vx - s * vy, s * vx + c * vy, self.r4k * (-w1 - w2 + w3 + w4)
 
     def step(self, u: Arr, dt: float) -> None:

@@ -16,6 +16,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from mwov_hil.control.batch.base import Arr, Batched
+import mwov_hil.libm as libm
 from mwov_hil.control.batch.pymath import py_clamp
 from mwov_hil.model.sensing import MAX_DELAY_SAMPLES, Sensing
 
@@ -39,8 +40,8 @@ def gauss_stream(rs: np.random.RandomState, count: int) -> np.ndarray:
     """The next `count` (even) values of random.gauss(0, 1) for a generator in the same state."""
     u = rs.random_sample(count).reshape(-1, 2)
     x2pi = u[:, 0] * TWOPI
-    g2rad = np.sqrt(-2.0 * np.log(1.0 - u[:, 1]))
-    return np.stack([np.cos(x2pi) * g2rad, np.sin(x2pi) * g2rad], axis=1).reshape(-1)
+    g2rad = np.sqrt(-2.0 * libm.log(1.0 - u[:, 1]))  # (libm's, as random.gauss: numpy's differ on AVX-512)
+    return np.stack([libm.cos(x2pi) * g2rad, libm.sin(x2pi) * g2rad], axis=1).reshape(-1)
 
 
 def _quantise(x: Arr, lsb: Any, lo: Any, hi: Any, ranged: Any) -> Arr:
