@@ -53,6 +53,31 @@ def test_monitor_records_a_stall_and_answers_for_a_window(mon):
         assert sm["fifo"]  # SCHED_FIFO where permitted
 
 
+def test_monitor_watches_each_cpu_on_a_thread_pinned_to_it(mon):
+    """A hypervisor takes one virtual CPU at a time: one watcher per CPU, each on its own CPU."""
+    from mwov_hil.realtime.stall import monitored_cpus
+
+    cpus = monitored_cpus()
+    time.sleep(0.3)
+    assert mon.summary()["cpus"] == len(cpus)
+    pinned = {}
+    for tid in os.listdir(f"/proc/{mon.pid}/task"):
+        with open(f"/proc/{mon.pid}/task/{tid}/comm") as f:
+            name = f.read().strip()
+        with open(f"/proc/{mon.pid}/task/{tid}/status") as f:
+            allowed = next(line.split(":", 1)[1].strip() for line in f if line.startswith("Cpus_allowed_list"))
+        if name.startswith("stall-cpu"):  # (not a library's idle helper thread)
+            pinned[name] = allowed
+    assert pinned == {f"stall-cpu{c}": str(c) for c in cpus}, pinned
+
+
+def test_stalls_of_several_cpus_merge_into_one_list():
+    from mwov_hil.realtime.stall import Stall, merge
+
+    got = merge([Stall(100, 50), Stall(10, 20), Stall(120, 10), Stall(140, 40), Stall(300, 5), Stall(25, 1)])
+    assert got == [Stall(10, 20), Stall(100, 80), Stall(300, 5)]
+
+
 def test_hold_and_fault_stop_verdicts_host_versus_ours(mon):
     t0, t1 = _stall(mon, 40)
     later = t1 + 250_000_000

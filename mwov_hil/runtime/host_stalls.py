@@ -2,9 +2,10 @@
 
 A hold trips when no fresh feedback came for `stale_periods` periods; a watchdog fault stop when the
 drivers got no command for `cmd_timeout_ms`. If the monitor (realtime/stall.py, at SCHED_FIFO) was
-itself late by about that long in the window just before the event, nothing could run on the host:
-the event coincided with a host stall. Otherwise the lateness was ours (or, without FIFO, CPU
-contention: the report says which monitor priority was in force).
+itself late by about that long on any CPU in the window just before the event, what ran there could
+not run: the event coincided with a host stall (the whole host, or the virtual CPU the loop was on).
+Otherwise the lateness was ours (or, without FIFO, CPU contention: the report says which monitor
+priority was in force).
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ def describe(rep: dict[str, Any]) -> str:
     if m is None:
         return "host stalls: not monitored (lockstep, or the monitor could not start)"
     pri = "SCHED_FIFO" if m["fifo"] else "normal priority: includes CPU contention"
+    n = m.get("cpus", 1)
+    pri += f", {n} CPU{'s' if n != 1 else ''}"
     h, hh = rep["holds"], rep["holds_host"]
     f, fh = rep["fault_stops"], rep["fault_stops_host"]
     return (
