@@ -41,10 +41,11 @@ from mwov_hil.control.batch.fastmath import _K1, _K2, _K3, _K4, _K5, _S1, _S2, _
 from mwov_hil.control.batch.jit import HAVE_NUMBA, JIT_DIGEST, NUMBA_VERSION, cache_dir, fma, jit, load_generated
 from mwov_hil.control.batch.jit import py_hypot
 from mwov_hil.sim.batch.compiled import (
-    ACT_DELAY, ALSB, ANOISE, COR, DELAY, FR_ON, GLIM, IMAX, INVR, IZONE, KD, KI, KP, LIM, LW, M,
+    ACT_DELAY, ALSB, AMP, ANOISE, COR, D, DELAY, FREQ, PHASE, STEP_AT, STEP_NM, UADD, UEND, UFG, UMG, USCALE, USTART,
+    FR_ON, GLIM, IMAX, INVR, IZONE, KD, KI, KP, LIM, LW, M,
     MINV, NOUT, O_DIV, O_FAULTS, O_LAST_T, O_LATE, O_MP, O_MPOS, O_MPOSA, O_MX, O_MY, O_NN, O_ROWS, O_SC, O_SP,
     O_SPA, O_ST, O_SW, O_SX, O_SXA, O_SY, O_SYA, ODO_K, ODO_R4, ODT, PHI0, R4, R4K, RKIND, RP, RTAB, SLSB,
-    SNOISE, SR_HI, SR_LO, SR_ON, ST_R4, ST_R4K, STEPS, TLSB, TR_HI, TR_LO, TR_ON, UKIND, VMAX, WMAX, X0, Y0, _env, _ref,
+    SNOISE, SR_HI, SR_LO, SR_ON, ST_R4, ST_R4K, STEPS, TLSB, TR_HI, TR_LO, TR_ON, UKIND, VMAX, WMAX, X0, Y0, _ref,
 )
 
 #: the RBF layer's shape: PW units (G0 x G1 Gaussians and the bias), constants of each generated engine (engine())
@@ -109,13 +110,15 @@ def _fill_words(mt: np.ndarray, n: int, out: np.ndarray) -> None:
             mt[624] = 0
         i0 = mt[624]
         take = min(624 - i0, n - done)
+        # unsigned indices: a signed one gets numba's negative-index wrap per element, which LLVM vectorised
+        # into a gather and a scatter (12 % of the fast engine's time on AVX-512); these are never negative
         for i in range(take):
-            y = mt[i0 + i]
+            y = mt[np.uint64(i0 + i)]
             y ^= y >> 11
             y ^= (y << 7) & 0x9D2C5680
             y ^= (y << 15) & 0xEFC60000
             y ^= y >> 18
-            out[done + i] = y & 0xFFFFFFFF
+            out[np.uint64(done + i)] = y & 0xFFFFFFFF
         mt[624] = i0 + take
         done += take
 
@@ -272,20 +275,31 @@ def _rk4_m(ET: np.ndarray, A: np.ndarray, B: np.ndarray, UA: np.ndarray, ENV: np
 
 
 @jit
+def _env_m(E: np.ndarray, m: int, t: float, shape: float, ENV: np.ndarray, o: int) -> None:
+    """compiled._env for member m into ENV[o:o + 3, m], the same operations in the same order, reading E[m, col]
+    in place: a row view E[m] (as _env takes) costs an atomic incref and decref of the array per call (numba's
+    NRT), which were ~25 % of the fast engine's CPU when made per member and substep."""
+    sn = math.sin(E[m, FREQ] * t + E[m, PHASE]) if E[m, AMP] != 0.0 else 0.0
+    delta = 0.0
+    if E[m, UKIND] >= 0 and not (t < E[m, USTART] or t > E[m, UEND]):
+        delta = E[m, USCALE] * shape
+    step = E[m, STEP_NM] if (E[m, STEP_NM] != 0.0 and t >= E[m, STEP_AT]) else 0.0  # Disturbance.torque_nm
+    tau = step if E[m, AMP] == 0.0 else E[m, AMP] * sn + step
+    ENV[o, m] = tau + E[m, UADD] * delta
+    ENV[o + 1, m] = 1.0 + E[m, UMG] * delta
+    ENV[o + 2, m] = E[m, D] * (1.0 + E[m, UFG] * delta)
+
+
+@jit
 def _envs_m(E: np.ndarray, shapes: np.ndarray, times: np.ndarray, ti: int, m: int, ENV: np.ndarray,
-            tmp: np.ndarray, first: bool, t_pl: float) -> None:
+            first: bool, t_pl: float) -> None:
     """The disturbance and uncertainty at the substep's three times for member m (compiled._env, libm's
     sin): env0 only on the first substep of the run (after it, env0 is the last substep's env1)."""
-    r = E[m]
-    kind = max(int(r[UKIND]), 0)
+    kind = max(int(E[m, UKIND]), 0)
     if first:
-        _env(r, t_pl, shapes[kind, ti, 0], tmp)
-        ENV[0, m], ENV[1, m], ENV[2, m] = tmp[0], tmp[1], tmp[2]
-    _env(r, times[ti, 0], shapes[kind, ti, 1], tmp)
-    ENV[3, m], ENV[4, m], ENV[5, m] = tmp[0], tmp[1], tmp[2]
-    _env(r, times[ti, 1], shapes[kind, ti, 2], tmp)
-    ENV[6, m], ENV[7, m], ENV[8, m] = tmp[0], tmp[1], tmp[2]
-
+        _env_m(E, m, t_pl, shapes[kind, ti, 0], ENV, 0)
+    _env_m(E, m, times[ti, 0], shapes[kind, ti, 1], ENV, 3)
+    _env_m(E, m, times[ti, 1], shapes[kind, ti, 2], ENV, 6)
 
 
 @jit
@@ -293,9 +307,8 @@ def _stack_m(E: np.ndarray, tables: np.ndarray, k: int, t: float, dt: float, m: 
              STK: np.ndarray, REF: np.ndarray, shared: bool, ref: np.ndarray) -> None:
     """ControlStack.step before the inner controller for member m: odometry, reference, outer PID, the
     wheel reference (run_members' code, libm and CPython's hypot: see the module's note)."""
-    r = E[m]
     if not shared:
-        _ref(r, tables, k, t, ref)
+        _ref(E[m], tables, k, t, ref)
     for i in range(9):
         REF[i, m] = ref[i]
     ox, oy, ophi = STK[_OX, m], STK[_OY, m], STK[_OPHI, m]
@@ -307,10 +320,10 @@ def _stack_m(E: np.ndarray, tables: np.ndarray, k: int, t: float, dt: float, m: 
         d3, d4 = SEN[2, m] - STK[_QPREV + 2, m], SEN[3, m] - STK[_QPREV + 3, m]
         for i in range(4):
             STK[_QPREV + i, m] = SEN[i, m]
-        o4 = r[ODO_R4]
+        o4 = E[m, ODO_R4]
         dx_b = o4 * (-d1 + d2 - d3 + d4)
         dy_b = o4 * (d1 + d2 + d3 + d4)
-        dphi = o4 * r[ODO_K] * (-d1 - d2 + d3 + d4)
+        dphi = o4 * E[m, ODO_K] * (-d1 - d2 + d3 + d4)
         half = 0.5 * dphi
         kk = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
         mid = ophi + half
@@ -320,26 +333,26 @@ def _stack_m(E: np.ndarray, tables: np.ndarray, k: int, t: float, dt: float, m: 
         ophi += dphi
         STK[_OX, m], STK[_OY, m], STK[_OPHI, m] = ox, oy, ophi
     w1, w2, w3, w4 = SEN[4, m], SEN[5, m], SEN[6, m], SEN[7, m]
-    r4 = r[ST_R4]
+    r4 = E[m, ST_R4]
     bx, by = r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4)
     cph, sph = math.cos(ophi), math.sin(ophi)
-    vwx, vwy, vwp = cph * bx - sph * by, sph * bx + cph * by, r[ST_R4K] * (-w1 - w2 + w3 + w4)
+    vwx, vwy, vwp = cph * bx - sph * by, sph * bx + cph * by, E[m, ST_R4K] * (-w1 - w2 + w3 + w4)
     a = ref[2] - ophi
     ex, ey, ep = ref[0] - ox, ref[1] - oy, math.atan2(math.sin(a), math.cos(a))
     i0, i1, i2 = STK[_INTEG, m], STK[_INTEG + 1, m], STK[_INTEG + 2, m]
-    c0 = ref[3] + r[KP] * ex + r[KI] * i0 + r[KD] * (ref[3] - vwx)
-    c1 = ref[4] + r[KP + 1] * ey + r[KI + 1] * i1 + r[KD + 1] * (ref[4] - vwy)
-    c2 = ref[5] + r[KP + 2] * ep + r[KI + 2] * i2 + r[KD + 2] * (ref[5] - vwp)
+    c0 = ref[3] + E[m, KP] * ex + E[m, KI] * i0 + E[m, KD] * (ref[3] - vwx)
+    c1 = ref[4] + E[m, KP + 1] * ey + E[m, KI + 1] * i1 + E[m, KD + 1] * (ref[4] - vwy)
+    c2 = ref[5] + E[m, KP + 2] * ep + E[m, KI + 2] * i2 + E[m, KD + 2] * (ref[5] - vwp)
     speed = py_hypot(c0, c1)
-    sat_v = speed > r[VMAX]
+    sat_v = speed > E[m, VMAX]
     if sat_v:
-        kv = r[VMAX] / speed
+        kv = E[m, VMAX] / speed
         c0 *= kv
         c1 *= kv
-    sat_w = abs(c2) > r[WMAX]
+    sat_w = abs(c2) > E[m, WMAX]
     if sat_w:
-        c2 = math.copysign(r[WMAX], c2)
-    odt, im, iz = r[ODT], r[IMAX], r[IZONE]
+        c2 = math.copysign(E[m, WMAX], c2)
+    odt, im, iz = E[m, ODT], E[m, IMAX], E[m, IZONE]
     if not sat_v:
         if abs(ex) < iz:
             STK[_INTEG, m] = max(-im, min(im, i0 + ex * odt))
@@ -352,7 +365,7 @@ def _stack_m(E: np.ndarray, tables: np.ndarray, k: int, t: float, dt: float, m: 
     abx = c * ref[6] + s * ref[7] + bw * by
     aby = -s * ref[6] + c * ref[7] - bw * bx
     abw = ref[8]
-    ir, lw = r[INVR], r[LW]
+    ir, lw = E[m, INVR], E[m, LW]
     for i in range(4):
         STK[_WDOLD + i, m] = STK[_WD + i, m]
     STK[_WD, m], STK[_WD + 1, m] = ir * (-bx + by - lw * bw), ir * (bx + by - lw * bw)
@@ -415,7 +428,6 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
     u1 = np.zeros(4 * NOISE_BLOCK + 2)
     u2 = np.zeros(4 * NOISE_BLOCK + 2)
     ref1 = np.zeros(9)
-    tmp3 = np.zeros(3)
     flag = np.zeros(nm, dtype=np.bool_)
     kmax = 0
     for m in range(nm):
@@ -592,7 +604,7 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
         # --- Plant.step: RK4 over dt in `sub` substeps ---
         for _ in range(sub):
             for m in range(nm):  # libm's sin of the disturbance (kept exact: fastmath.py)
-                _envs_m(E, shapes, times, ti, m, ENV, tmp3, k == 0 and ti == 0, t_pl)
+                _envs_m(E, shapes, times, ti, m, ENV, k == 0 and ti == 0, t_pl)
             if ti % RESYNC == 0:
                 for m in range(nm):
                     A[_PC, m], A[_PS, m] = math.cos(A[_PHI, m]), math.sin(A[_PHI, m])

@@ -147,7 +147,6 @@ def run_mmx(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shap
     u1 = np.zeros(4 * NOISE_BLOCK + 2)
     u2 = np.zeros(4 * NOISE_BLOCK + 2)
     ref1 = np.zeros(9)
-    tmp3 = np.zeros(3)
     kmax = 0
     for m in range(nm):
         kmax = max(kmax, int(ET[STEPS, m]))
@@ -345,7 +344,7 @@ def run_mmx(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shap
         # --- Plant.step: RK4 over dt in `sub` substeps, each stage's cos/sin by libm in loops of their own ---
         for si in range(sub):
             for m in range(nm):  # libm's sin of the disturbance; env0 afresh at the period's start (run_members)
-                _envs_m(E, shapes, times, ti, m, ENV, tmp3, si == 0, t_pl)
+                _envs_m(E, shapes, times, ti, m, ENV, si == 0, t_pl)
             for m in range(nm):
                 RK[_CS, m], RK[_SN, m] = math.cos(A[_PHI, m]), math.sin(A[_PHI, m])
             for m in range(nm):
