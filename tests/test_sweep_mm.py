@@ -112,10 +112,11 @@ def _avx2() -> bool:
 
 @pytest.mark.slow
 @needs_numba
-@pytest.mark.skipif(not _avx2(), reason="the vector loops are AVX2 (ymm) code on a CPU that has it")
+@pytest.mark.skipif(not _avx2(), reason="the vector loops are AVX2 (ymm) or AVX-512 (zmm) code on a CPU that has it")
 def test_member_loops_compile_to_vector_code():
-    """The member loops are AVX2 code: numba's assembly of a fresh compile (the cached engine keeps none) has
-    packed (ymm) multiplies, divisions (ftanh, the plant's 1 / (1 + delta)) and roundings (fexp's 2^k)."""
+    """The member loops are vector code: numba's assembly of a fresh compile (the cached engine keeps none) has
+    packed multiplies, divisions (ftanh, the plant's 1 / (1 + delta)) and roundings (fexp's 2^k), on ymm
+    registers (AVX2: vroundpd) or zmm ones (AVX-512, which LLVM picks where the CPU has it: vrndscalepd)."""
     import numba
 
     scs = study(2, 0.01)
@@ -127,8 +128,8 @@ def test_member_loops_compile_to_vector_code():
         fn(p, s0.copy(), pk["e"], pk["times"], pk["shapes"], pk["mt"], pk["gn"], pk["tables"], pk["dt"], pk["sub"],
            1.0, 1.0, np.zeros((2, 20)), True)
     asm = "\n".join(fn.inspect_asm().values())
-    for op in ("vmulpd", "vdivpd", "vroundpd"):
-        assert re.search(rf"\b{op}\s+[^\n]*ymm", asm), op
+    for op in ("vmulpd", "vdivpd", "(vroundpd|vrndscalepd)"):
+        assert re.search(rf"\b{op}\s+[^\n]*[yz]mm", asm), op
 
 
 @pytest.mark.slow

@@ -275,110 +275,119 @@ def _rk4_m(ET: np.ndarray, A: np.ndarray, B: np.ndarray, UA: np.ndarray, ENV: np
 
 
 @jit
-def _env_m(E: np.ndarray, m: int, t: float, shape: float, ENV: np.ndarray, o: int) -> None:
-    """compiled._env for member m into ENV[o:o + 3, m], the same operations in the same order, reading E[m, col]
-    in place: a row view E[m] (as _env takes) costs an atomic incref and decref of the array per call (numba's
-    NRT), which were ~25 % of the fast engine's CPU when made per member and substep."""
-    sn = math.sin(E[m, FREQ] * t + E[m, PHASE]) if E[m, AMP] != 0.0 else 0.0
+def _env_v(t: float, shape: float, amp: float, freq: float, phase: float, ukind: float, ustart: float, uend: float,
+           uscale: float, step_nm: float, step_at: float, uadd: float, umg: float, d: float,
+           ufg: float) -> tuple[float, float, float]:
+    """compiled._env (tau, 1 + delta_M, friction) of one member from its row's values, the same operations in the
+    same order. Scalars only: a helper that takes an array, inlined into a loop over the members, costs an atomic
+    incref and decref of it per member (numba's NRT; ~25 % of the fast engine's CPU when it was so)."""
+    sn = math.sin(freq * t + phase) if amp != 0.0 else 0.0
     delta = 0.0
-    if E[m, UKIND] >= 0 and not (t < E[m, USTART] or t > E[m, UEND]):
-        delta = E[m, USCALE] * shape
-    step = E[m, STEP_NM] if (E[m, STEP_NM] != 0.0 and t >= E[m, STEP_AT]) else 0.0  # Disturbance.torque_nm
-    tau = step if E[m, AMP] == 0.0 else E[m, AMP] * sn + step
-    ENV[o, m] = tau + E[m, UADD] * delta
-    ENV[o + 1, m] = 1.0 + E[m, UMG] * delta
-    ENV[o + 2, m] = E[m, D] * (1.0 + E[m, UFG] * delta)
+    if ukind >= 0 and not (t < ustart or t > uend):
+        delta = uscale * shape
+    step = step_nm if (step_nm != 0.0 and t >= step_at) else 0.0  # Disturbance.torque_nm
+    tau = step if amp == 0.0 else amp * sn + step
+    return tau + uadd * delta, 1.0 + umg * delta, d * (1.0 + ufg * delta)
 
 
 @jit
-def _envs_m(E: np.ndarray, shapes: np.ndarray, times: np.ndarray, ti: int, m: int, ENV: np.ndarray,
-            first: bool, t_pl: float) -> None:
-    """The disturbance and uncertainty at the substep's three times for member m (compiled._env, libm's
+def _envs(E: np.ndarray, shapes: np.ndarray, times: np.ndarray, ti: int, nm: int, ENV: np.ndarray, first: bool,
+          t_pl: float) -> None:
+    """The disturbance and uncertainty at the substep's three times for every member (compiled._env, libm's
     sin): env0 only on the first substep of the run (after it, env0 is the last substep's env1)."""
-    kind = max(int(E[m, UKIND]), 0)
-    if first:
-        _env_m(E, m, t_pl, shapes[kind, ti, 0], ENV, 0)
-    _env_m(E, m, times[ti, 0], shapes[kind, ti, 1], ENV, 3)
-    _env_m(E, m, times[ti, 1], shapes[kind, ti, 2], ENV, 6)
+    for m in range(nm):
+        amp, fq, ph, uk, us, ue = E[m, AMP], E[m, FREQ], E[m, PHASE], E[m, UKIND], E[m, USTART], E[m, UEND]
+        usc, sn, sa, ua = E[m, USCALE], E[m, STEP_NM], E[m, STEP_AT], E[m, UADD]
+        ug, d, uf = E[m, UMG], E[m, D], E[m, UFG]
+        kind = max(int(uk), 0)
+        if first:
+            ENV[0, m], ENV[1, m], ENV[2, m] = _env_v(t_pl, shapes[kind, ti, 0], amp, fq, ph, uk, us, ue, usc, sn, sa,
+                                                     ua, ug, d, uf)
+        ENV[3, m], ENV[4, m], ENV[5, m] = _env_v(times[ti, 0], shapes[kind, ti, 1], amp, fq, ph, uk, us, ue, usc, sn,
+                                                 sa, ua, ug, d, uf)
+        ENV[6, m], ENV[7, m], ENV[8, m] = _env_v(times[ti, 1], shapes[kind, ti, 2], amp, fq, ph, uk, us, ue, usc, sn,
+                                                 sa, ua, ug, d, uf)
 
 
 @jit
-def _stack_m(E: np.ndarray, tables: np.ndarray, k: int, t: float, dt: float, m: int, SEN: np.ndarray,
-             STK: np.ndarray, REF: np.ndarray, shared: bool, ref: np.ndarray) -> None:
-    """ControlStack.step before the inner controller for member m: odometry, reference, outer PID, the
-    wheel reference (run_members' code, libm and CPython's hypot: see the module's note)."""
-    if not shared:
-        _ref(E[m], tables, k, t, ref)
-    for i in range(9):
-        REF[i, m] = ref[i]
-    ox, oy, ophi = STK[_OX, m], STK[_OY, m], STK[_OPHI, m]
-    if k == 0:
+def _stack(E: np.ndarray, tables: np.ndarray, k: int, t: float, dt: float, nm: int, SEN: np.ndarray,
+           STK: np.ndarray, REF: np.ndarray, shared: bool, ref: np.ndarray) -> None:
+    """ControlStack.step before the inner controller for every member: odometry, reference, outer PID, the
+    wheel reference (run_members' code, libm and CPython's hypot: see the module's note). The loop over the
+    members is here, not the caller's: its body calls no helper that takes an array (see _env_v)."""
+    for m in range(nm):
+        if not shared:
+            _ref(E[m], tables, k, t, ref)
+        for i in range(9):
+            REF[i, m] = ref[i]
+        ox, oy, ophi = STK[_OX, m], STK[_OY, m], STK[_OPHI, m]
+        if k == 0:
+            for i in range(4):
+                STK[_QPREV + i, m] = SEN[i, m]
+        else:
+            d1, d2 = SEN[0, m] - STK[_QPREV, m], SEN[1, m] - STK[_QPREV + 1, m]
+            d3, d4 = SEN[2, m] - STK[_QPREV + 2, m], SEN[3, m] - STK[_QPREV + 3, m]
+            for i in range(4):
+                STK[_QPREV + i, m] = SEN[i, m]
+            o4 = E[m, ODO_R4]
+            dx_b = o4 * (-d1 + d2 - d3 + d4)
+            dy_b = o4 * (d1 + d2 + d3 + d4)
+            dphi = o4 * E[m, ODO_K] * (-d1 - d2 + d3 + d4)
+            half = 0.5 * dphi
+            kk = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
+            mid = ophi + half
+            c, s = kk * math.cos(mid), kk * math.sin(mid)
+            ox += c * dx_b - s * dy_b
+            oy += s * dx_b + c * dy_b
+            ophi += dphi
+            STK[_OX, m], STK[_OY, m], STK[_OPHI, m] = ox, oy, ophi
+        w1, w2, w3, w4 = SEN[4, m], SEN[5, m], SEN[6, m], SEN[7, m]
+        r4 = E[m, ST_R4]
+        bx, by = r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4)
+        cph, sph = math.cos(ophi), math.sin(ophi)
+        vwx, vwy, vwp = cph * bx - sph * by, sph * bx + cph * by, E[m, ST_R4K] * (-w1 - w2 + w3 + w4)
+        a = ref[2] - ophi
+        ex, ey, ep = ref[0] - ox, ref[1] - oy, math.atan2(math.sin(a), math.cos(a))
+        i0, i1, i2 = STK[_INTEG, m], STK[_INTEG + 1, m], STK[_INTEG + 2, m]
+        c0 = ref[3] + E[m, KP] * ex + E[m, KI] * i0 + E[m, KD] * (ref[3] - vwx)
+        c1 = ref[4] + E[m, KP + 1] * ey + E[m, KI + 1] * i1 + E[m, KD + 1] * (ref[4] - vwy)
+        c2 = ref[5] + E[m, KP + 2] * ep + E[m, KI + 2] * i2 + E[m, KD + 2] * (ref[5] - vwp)
+        speed = py_hypot(c0, c1)
+        sat_v = speed > E[m, VMAX]
+        if sat_v:
+            kv = E[m, VMAX] / speed
+            c0 *= kv
+            c1 *= kv
+        sat_w = abs(c2) > E[m, WMAX]
+        if sat_w:
+            c2 = math.copysign(E[m, WMAX], c2)
+        odt, im, iz = E[m, ODT], E[m, IMAX], E[m, IZONE]
+        if not sat_v:
+            if abs(ex) < iz:
+                STK[_INTEG, m] = max(-im, min(im, i0 + ex * odt))
+            if abs(ey) < iz:
+                STK[_INTEG + 1, m] = max(-im, min(im, i1 + ey * odt))
+        if not sat_w and abs(ep) < iz:
+            STK[_INTEG + 2, m] = max(-im, min(im, i2 + ep * odt))
+        c, s = cph, sph
+        bx, by, bw = c * c0 + s * c1, -s * c0 + c * c1, c2
+        abx = c * ref[6] + s * ref[7] + bw * by
+        aby = -s * ref[6] + c * ref[7] - bw * bx
+        abw = ref[8]
+        ir, lw = E[m, INVR], E[m, LW]
         for i in range(4):
-            STK[_QPREV + i, m] = SEN[i, m]
-    else:
-        d1, d2 = SEN[0, m] - STK[_QPREV, m], SEN[1, m] - STK[_QPREV + 1, m]
-        d3, d4 = SEN[2, m] - STK[_QPREV + 2, m], SEN[3, m] - STK[_QPREV + 3, m]
-        for i in range(4):
-            STK[_QPREV + i, m] = SEN[i, m]
-        o4 = E[m, ODO_R4]
-        dx_b = o4 * (-d1 + d2 - d3 + d4)
-        dy_b = o4 * (d1 + d2 + d3 + d4)
-        dphi = o4 * E[m, ODO_K] * (-d1 - d2 + d3 + d4)
-        half = 0.5 * dphi
-        kk = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
-        mid = ophi + half
-        c, s = kk * math.cos(mid), kk * math.sin(mid)
-        ox += c * dx_b - s * dy_b
-        oy += s * dx_b + c * dy_b
-        ophi += dphi
-        STK[_OX, m], STK[_OY, m], STK[_OPHI, m] = ox, oy, ophi
-    w1, w2, w3, w4 = SEN[4, m], SEN[5, m], SEN[6, m], SEN[7, m]
-    r4 = E[m, ST_R4]
-    bx, by = r4 * (-w1 + w2 - w3 + w4), r4 * (w1 + w2 + w3 + w4)
-    cph, sph = math.cos(ophi), math.sin(ophi)
-    vwx, vwy, vwp = cph * bx - sph * by, sph * bx + cph * by, E[m, ST_R4K] * (-w1 - w2 + w3 + w4)
-    a = ref[2] - ophi
-    ex, ey, ep = ref[0] - ox, ref[1] - oy, math.atan2(math.sin(a), math.cos(a))
-    i0, i1, i2 = STK[_INTEG, m], STK[_INTEG + 1, m], STK[_INTEG + 2, m]
-    c0 = ref[3] + E[m, KP] * ex + E[m, KI] * i0 + E[m, KD] * (ref[3] - vwx)
-    c1 = ref[4] + E[m, KP + 1] * ey + E[m, KI + 1] * i1 + E[m, KD + 1] * (ref[4] - vwy)
-    c2 = ref[5] + E[m, KP + 2] * ep + E[m, KI + 2] * i2 + E[m, KD + 2] * (ref[5] - vwp)
-    speed = py_hypot(c0, c1)
-    sat_v = speed > E[m, VMAX]
-    if sat_v:
-        kv = E[m, VMAX] / speed
-        c0 *= kv
-        c1 *= kv
-    sat_w = abs(c2) > E[m, WMAX]
-    if sat_w:
-        c2 = math.copysign(E[m, WMAX], c2)
-    odt, im, iz = E[m, ODT], E[m, IMAX], E[m, IZONE]
-    if not sat_v:
-        if abs(ex) < iz:
-            STK[_INTEG, m] = max(-im, min(im, i0 + ex * odt))
-        if abs(ey) < iz:
-            STK[_INTEG + 1, m] = max(-im, min(im, i1 + ey * odt))
-    if not sat_w and abs(ep) < iz:
-        STK[_INTEG + 2, m] = max(-im, min(im, i2 + ep * odt))
-    c, s = cph, sph
-    bx, by, bw = c * c0 + s * c1, -s * c0 + c * c1, c2
-    abx = c * ref[6] + s * ref[7] + bw * by
-    aby = -s * ref[6] + c * ref[7] - bw * bx
-    abw = ref[8]
-    ir, lw = E[m, INVR], E[m, LW]
-    for i in range(4):
-        STK[_WDOLD + i, m] = STK[_WD + i, m]
-    STK[_WD, m], STK[_WD + 1, m] = ir * (-bx + by - lw * bw), ir * (bx + by - lw * bw)
-    STK[_WD + 2, m], STK[_WD + 3, m] = ir * (-bx + by + lw * bw), ir * (bx + by + lw * bw)
-    STK[_AD, m], STK[_AD + 1, m] = ir * (-abx + aby - lw * abw), ir * (abx + aby - lw * abw)
-    STK[_AD + 2, m], STK[_AD + 3, m] = ir * (-abx + aby + lw * abw), ir * (abx + aby + lw * abw)
-    if k == 0:
-        for i in range(4):
-            STK[_QD + i, m] = SEN[i, m]
-    else:
-        hq = 0.5 * dt
-        for i in range(4):
-            STK[_QD + i, m] = STK[_QD + i, m] + hq * (STK[_WDOLD + i, m] + STK[_WD + i, m])
+            STK[_WDOLD + i, m] = STK[_WD + i, m]
+        STK[_WD, m], STK[_WD + 1, m] = ir * (-bx + by - lw * bw), ir * (bx + by - lw * bw)
+        STK[_WD + 2, m], STK[_WD + 3, m] = ir * (-bx + by + lw * bw), ir * (bx + by + lw * bw)
+        STK[_AD, m], STK[_AD + 1, m] = ir * (-abx + aby - lw * abw), ir * (abx + aby - lw * abw)
+        STK[_AD + 2, m], STK[_AD + 3, m] = ir * (-abx + aby + lw * abw), ir * (abx + aby + lw * abw)
+        if k == 0:
+            for i in range(4):
+                STK[_QD + i, m] = SEN[i, m]
+        else:
+            hq = 0.5 * dt
+            for i in range(4):
+                STK[_QD + i, m] = STK[_QD + i, m] + hq * (STK[_WDOLD + i, m] + STK[_WD + i, m])
 
 
 # robust NNASMC's parameter rows (control/batch/nnasmc_robust.py _pack / _pack_fast)
@@ -468,8 +477,7 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
         # --- the stack before the inner controller (scalar: libm) ---
         if shared_ref:
             _ref(E[0], tables, k, t, ref1)
-        for m in range(nm):
-            _stack_m(E, tables, k, t, dt, m, SEN, STK, REF, shared_ref, ref1)
+        _stack(E, tables, k, t, dt, nm, SEN, STK, REF, shared_ref, ref1)
         # --- robust NNASMC, step_fast: s, the factorised Gaussians' factors ---
         for i in range(4):
             for m in range(nm):
@@ -603,8 +611,7 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
                 UA[i, m] = lim if v > lim else (-lim if v < -lim else v)
         # --- Plant.step: RK4 over dt in `sub` substeps ---
         for _ in range(sub):
-            for m in range(nm):  # libm's sin of the disturbance (kept exact: fastmath.py)
-                _envs_m(E, shapes, times, ti, m, ENV, k == 0 and ti == 0, t_pl)
+            _envs(E, shapes, times, ti, nm, ENV, k == 0 and ti == 0, t_pl)  # libm's sin (kept exact: fastmath.py)
             if ti % RESYNC == 0:
                 for m in range(nm):
                     A[_PC, m], A[_PS, m] = math.cos(A[_PHI, m]), math.sin(A[_PHI, m])

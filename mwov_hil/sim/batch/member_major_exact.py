@@ -34,8 +34,8 @@ from mwov_hil.sim.batch.compiled import (
 from mwov_hil.sim.batch.member_major import (
     _AD, _ALIVE, _AS, _AW, _D0, _DOT, _DTP, _FAULTS, _GAM, _IPHI, _K1P, _K2P, _KO, _LAM, _LEAK, _M0, _MEP, _MP,
     _MPOS, _MPOSA, _MX, _MY, _NN, _NPL, _NSTK, _OK, _OPHI, _OX, _OY, _PHI, _PW, _Q, _QD, _SC, _SP, _SPA, _ST, _SW,
-    _SX, _SXA, _SY, _SYA, _TX, _TY, _U, _UPREV, _W, _WD, _WMX, _X, _Y, MAX_LANES, NOISE_BLOCK, _acc_m, _envs_m,
-    _fill_words, _stack_m, _vel_m, shared_reference, vector_checks,
+    _SX, _SXA, _SY, _SYA, _TX, _TY, _U, _UPREV, _W, _WD, _WMX, _X, _Y, MAX_LANES, NOISE_BLOCK, _acc_m, _envs,
+    _fill_words, _stack, _vel_m, shared_reference, vector_checks,
 )
 
 #: the RBF layer's width (its units, bias included): a constant of each generated engine (engine())
@@ -186,8 +186,7 @@ def run_mmx(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shap
         # --- the stack before the inner controller (scalar: libm) ---
         if shared_ref:
             _ref(E[0], tables, k, t, ref1)
-        for m in range(nm):
-            _stack_m(E, tables, k, t, dt, m, SEN, STK, REF, shared_ref, ref1)
+        _stack(E, tables, k, t, dt, nm, SEN, STK, REF, shared_ref, ref1)
         # --- robust NNASMC, _step: s, tanh's arguments ---
         for i in range(4):
             for m in range(nm):
@@ -343,8 +342,7 @@ def run_mmx(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shap
                 UA[i, m] = lim if v > lim else (-lim if v < -lim else v)
         # --- Plant.step: RK4 over dt in `sub` substeps, each stage's cos/sin by libm in loops of their own ---
         for si in range(sub):
-            for m in range(nm):  # libm's sin of the disturbance; env0 afresh at the period's start (run_members)
-                _envs_m(E, shapes, times, ti, m, ENV, si == 0, t_pl)
+            _envs(E, shapes, times, ti, nm, ENV, si == 0, t_pl)  # libm's sin; env0 afresh at the period's start
             for m in range(nm):
                 RK[_CS, m], RK[_SN, m] = math.cos(A[_PHI, m]), math.sin(A[_PHI, m])
             for m in range(nm):
