@@ -65,7 +65,10 @@ def _check_stamps(path: str, run) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", [pytest.param("realtime", marks=pytest.mark.realtime), "lockstep", "fault"])
 def test_hil_summary_equals_analyze_of_its_log(tmp_path, kind):
-    args = {"realtime": ["run", "--scenario", "case2", "--duration", "3", "-q"],
+    # (real time: SCHED_FIFO where allowed, and a watchdog that a 20-44 ms freeze of this shared VM does not
+    # trip: the point is the summary against its log, as in tests/test_hil_realtime.py)
+    args = {"realtime": ["run", "--scenario", "case2", "--duration", "3", "-q",
+                         "--rt", "20", "--cmd-timeout-ms", "100"],
             "lockstep": ["run", "--scenario", "case2", "--duration", "3", "--lockstep", "-q"],
             "fault": ["run", "--scenario", "case2", "--duration", "3", "-q",
                       "--fault", "silence_at_s=1.5", "--fault", "silence_ms=800"]}[kind]
