@@ -885,3 +885,63 @@ def test_send_classic_is_send_classic_batch_of_one_frame(bus_factory):
     a.shutdown()
     with pytest.raises(can.CanOperationError):
         a.send_classic(0x100, b"")
+
+
+def _slot_bytes(bus) -> bytes:
+    """The last slot written on `bus`'s ring: its bytes after the sequence and the stamp (token, size, frame)."""
+    from mwov_hil.bus import loopback as lb
+
+    seq = lb._U64.unpack_from(bus._mm, lb._SEQ_AT)[0]
+    at = lb._SLOTS_AT + (seq - 1) % lb.RING_SLOTS * lb._SLOT.size
+    return bytes(bus._mm[at + 16:at + lb._SLOT.size])
+
+
+@pytest.mark.parametrize("can_id,data", [(0x100, bytes(range(8))), (0x7FF, b""), (0x10, b"\x01\x02\x03"),
+                                         (0, bytearray(b"\xff" * 5))])
+def test_send_classic_writes_the_slot_send_classic_batch_writes(bus_factory, can_id, data):
+    """send_classic packs its slot with one struct: byte for byte the slot of send_classic_batch (pack_classic's
+    frame, zero-padded), whatever was in the slot before."""
+    from mwov_hil.bus import loopback as lb
+
+    a, b = bus_factory(), bus_factory()
+    assert b.recv_batch(0.0) == []
+    a.send_classic_batch([(can_id, data)])
+    want = _slot_bytes(a)
+    for _ in range(lb.RING_SLOTS - 1):  # (the next send_classic reuses a slot that held an 8-byte frame)
+        a._append(lb._U64.unpack_from(a._mm, lb._SEQ_AT)[0], [lb.pack_classic(0x7AB, b"\xee" * 8)])
+    a.send_classic(can_id, data)
+    assert _slot_bytes(a) == want
+
+
+def test_a_read_whose_slots_a_writer_reused_during_the_copy_drops_and_counts_them(bus_factory, monkeypatch):
+    """The receive copies the ring with no lock and checks the sequence after: a reader RING_SLOTS - 1 frames behind
+    whose two oldest slots a writer reuses while it copies gets the frames after them, in order, and counts the two
+    in `rx_dropped` (as a reader falling behind); the two new frames come with its next read."""
+    from mwov_hil.bus import loopback as lb
+
+    n = lb.RING_SLOTS - 1
+    a, b = bus_factory(), bus_factory(backlog=n)
+    assert b.recv_frames(0.0) == []
+    for i in range(0, n, 512):
+        a.send_classic_batch([(0x100, struct.pack("<I", j)) for j in range(i, min(i + 512, n))])
+    real = lb._SLOT
+
+    class WriterDuringCopy:  # the slot layout, with a writer taking its turn at the first slot copied
+        size, pack_into = real.size, real.pack_into
+        fired = False
+
+        def unpack_from(self, mm, at):
+            if not self.fired:
+                self.fired = True
+                a.send_classic_batch([(0x100, struct.pack("<I", n)), (0x100, struct.pack("<I", n + 1))])
+            return real.unpack_from(mm, at)
+
+    monkeypatch.setattr(lb, "_SLOT", WriterDuringCopy())
+    got = b.recv_frames(0.0, limit=lb.RING_SLOTS)
+    monkeypatch.setattr(lb, "_SLOT", real)
+    more = b.recv_frames(0.0, limit=lb.RING_SLOTS)
+    while more:  # (a read copies at most 4096 frames)
+        got += more
+        more = b.recv_frames(0.0, limit=lb.RING_SLOTS)
+    assert [struct.unpack("<I", f[2])[0] for f in got] == list(range(2, n + 2))
+    assert b.stats()["dropped"] == 2

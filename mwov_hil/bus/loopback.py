@@ -105,6 +105,12 @@ _SLOT = struct.Struct("<QqIH2x72s")  # seq + 1 once written, stamp ns, sender to
 _SLOTS_AT = _MEMBERS_AT + MAX_MEMBERS * _MEMBER.size
 RING_BYTES = _SLOTS_AT + RING_SLOTS * _SLOT.size
 _U64 = struct.Struct("<Q")
+_SLOT_SIZE = _SLOT.size
+#: `_SLOT` holding `pack_classic(can_id, data)`: can_id, len, 3 zero bytes, data zero-padded to 8, the rest of the
+#: 72-byte frame field zero (struct writes pad bytes as zeros): one pack for `send_classic`
+_CLASSIC_SLOT = struct.Struct("<QqIH2xIB3x8s56x")
+assert _CLASSIC_SLOT.size == _SLOT.size
+flock, LOCK_EX, LOCK_UN, time_ns = fcntl.flock, fcntl.LOCK_EX, fcntl.LOCK_UN, time.time_ns
 _F_FD = 1
 _F_READING = 2
 _F_QUIET = 8  # polls at its own ticks: do not ring its doorbell (see the module docstring)
@@ -570,25 +576,30 @@ class LoopbackBus(BusABC):
 
     def send_classic(self, can_id: int, data: bytes) -> None:
         """`send_classic_batch(((can_id, data),))`: one classic 11-bit data frame (the controller's command, every
-        period), the same checks, the same slot and doorbells, with less Python on the way."""
+        period), the same checks, the same slot and doorbells, with less Python on the way: the slot is packed
+        by one struct (`_CLASSIC_SLOT`: `_SLOT` with `pack_classic`'s frame inside, the same bytes)."""
         if self._is_shutdown:
             raise CanOperationError("loopback bus is shut down")
-        frame = pack_classic(can_id, data)
-        mm, wfd = self._mm, self._wfd
-        with self._send_lock:
+        if type(data) is not bytes:
+            data = bytes(data)
+        n = len(data)
+        if not 0 <= can_id <= CAN_SFF_MASK or n > 8:
+            pack_classic(can_id, data)  # (raises its CanOperationError)
+        mm, wfd, lock = self._mm, self._wfd, self._send_lock
+        with lock:
             if self._is_shutdown:
                 raise CanOperationError("loopback bus is shut down")
-            fcntl.flock(wfd, fcntl.LOCK_EX)
+            flock(wfd, LOCK_EX)
             try:
                 seq = _U64.unpack_from(mm, _SEQ_AT)[0]
-                _SLOT.pack_into(mm, _SLOTS_AT + (seq % RING_SLOTS) * _SLOT.size, seq + 1, time.time_ns(), self._token,
-                                CAN_MTU, frame)
+                _CLASSIC_SLOT.pack_into(mm, _SLOTS_AT + (seq % RING_SLOTS) * _SLOT_SIZE, seq + 1, time_ns(),
+                                        self._token, CAN_MTU, can_id, n, data)
                 _U64.pack_into(mm, _SEQ_AT, seq + 1)  # (publish: as _append)
                 if _U64.unpack_from(mm, 32)[0] != self._gen:
                     self._refresh_peers()
-                peers = self._to_ring()
+                peers = self._to_ring() if self._peers else None
             finally:
-                fcntl.flock(wfd, fcntl.LOCK_UN)
+                flock(wfd, LOCK_UN)
             if peers:
                 self._ring_doorbells(peers)
         self._sent += 1
@@ -686,50 +697,72 @@ class LoopbackBus(BusABC):
             fcntl.flock(self._wfd, fcntl.LOCK_UN)
 
     def _fill(self, limit: int = 4096) -> None:
-        """Copy the frames we have not read yet from the ring (under the readers' shared lock)."""
-        mm, rfd = self._mm, self._rfd
+        """Copy the frames we have not read yet from the ring, with no lock: a seqlock's read (see `_copy`)."""
+        mm = self._mm
         first = not self._filled
         self._filled = True
         self._start_reading()
-        if not first and _U64.unpack_from(mm, _SEQ_AT)[0] == self._read_seq:
-            # Nothing new, seen without the lock (an aligned 8-byte read: the writer moves the sequence on
-            # after the slot, under its lock): a waiting recv goes on to select at once, two syscalls sooner.
-            # A frame written after this read rings our doorbell after it, so select wakes for it.
+        seq = _U64.unpack_from(mm, _SEQ_AT)[0]
+        if not first and seq == self._read_seq:
+            # Nothing new (an aligned 8-byte read: the writer moves the sequence on after the slot, under its
+            # lock): a waiting recv goes on to select at once. A frame written after this read rings our
+            # doorbell after it, so select wakes for it.
             return
-        fcntl.flock(rfd, fcntl.LOCK_SH)
-        try:
-            seq = _U64.unpack_from(mm, _SEQ_AT)[0]
-            r = self._read_seq
-            if first and seq - r > self._max_lag:
-                # frames sent between opening the bus and its first read: not a reader falling behind (it
-                # had not begun); it starts `backlog` frames back, and `stats()` counts what it skipped
-                self._skipped_first = seq - self._max_lag - r
-                r = seq - self._max_lag
-            behind = seq - r
-            if behind > self._lag_peak:
-                self._lag_peak = behind
-            if behind > self._max_lag:  # fell too far behind: lose the oldest, and know it (SO_RXQ_OVFL)
-                self._rx_dropped += behind - self._max_lag
-                r = seq - self._max_lag
-            n = min(seq - r, limit)
-            if n <= 0:
-                return
-            unpack, size = _SLOT.unpack_from, _SLOT.size
-            out = self._pending
-            if self._pending_at:
-                del out[:self._pending_at]
-                self._pending_at = 0
-            own = None if self.receive_own_messages else self._token
+        r = self._read_seq
+        if first and seq - r > self._max_lag:
+            # frames sent between opening the bus and its first read: not a reader falling behind (it
+            # had not begun); it starts `backlog` frames back, and `stats()` counts what it skipped
+            self._skipped_first = seq - self._max_lag - r
+            r = seq - self._max_lag
+        behind = seq - r
+        if behind > self._lag_peak:
+            self._lag_peak = behind
+        if behind > self._max_lag:  # fell too far behind: lose the oldest, and know it (SO_RXQ_OVFL)
+            self._rx_dropped += behind - self._max_lag
+            r = seq - self._max_lag
+        n = min(seq - r, limit)
+        if n <= 0:
+            return
+        out = self._pending
+        if self._pending_at:
+            del out[:self._pending_at]
+            self._pending_at = 0
+        self._copy(r, n, out)
+        r += n
+        self._read_seq = r
+        row = _MEMBERS_AT + self._row * _MEMBER.size
+        _U64.pack_into(mm, row + 8, r)
+        _U64.pack_into(mm, row + 24, self._rx_dropped)
+
+    def _copy(self, r: int, n: int, out: list[tuple[int, int, bytes]]) -> None:
+        """Append slots r .. r+n-1 (all published) to `out`, as (stamp ns, sender, frame), our own left out.
+
+        Why no lock: the readers' shared flock cost a syscall pair per read, and a reader preempted while holding
+        it stalled every sender, the controller's command included. A slot changes only when a writer reuses
+        it for the frame RING_SLOTS later, and writers publish the sequence after the slot (one writer at a
+        time, under the writers' lock). So after copying, the sequence is read again (x86 and the Python
+        calls between keep the loads in order): slot k is intact if no writer can have begun frame
+        k + RING_SLOTS, i.e. k + RING_SLOTS > seq_now. A slot that may have been overwritten is dropped and
+        counted in `rx_dropped`, as a reader that fell behind loses its oldest frames (it can only happen to a
+        reader RING_SLOTS - 1 frames behind while frames keep coming; `backlog` is at most that)."""
+        mm, unpack, size = self._mm, _SLOT.unpack_from, _SLOT.size
+        own = None if self.receive_own_messages else self._token
+        while True:
+            start = len(out)
             for k in range(r, r + n):
                 _s, ts, token, ln, frame = unpack(mm, _SLOTS_AT + (k % RING_SLOTS) * size)
                 if token != own:  # (our own frames are not copied, as _next would skip them: a sender reads its
                     out.append((ts, token, frame[:ln]))  # every frame back, the emulator 4-8 a period)
-            r += n
-            self._read_seq = r
-            struct.pack_into("<Q", mm, _MEMBERS_AT + self._row * _MEMBER.size + 8, r)
-            struct.pack_into("<Q", mm, _MEMBERS_AT + self._row * _MEMBER.size + 24, self._rx_dropped)
-        finally:
-            fcntl.flock(rfd, fcntl.LOCK_UN)
+            safe = _U64.unpack_from(mm, _SEQ_AT)[0] - RING_SLOTS + 1  # the oldest slot no writer can have begun
+            if r >= safe:
+                return
+            # (the rare case) the copies may be torn: drop them all, count the slots lost, copy the rest again
+            del out[start:]
+            lost = min(safe, r + n) - r
+            self._rx_dropped += lost
+            r, n = r + lost, n - lost
+            if n <= 0:
+                return
 
     def _next(self, raw: bool = False) -> Any:
         """The next acceptable frame among those copied, or None. `raw`: a classic 11-bit data frame from another
