@@ -945,3 +945,24 @@ def test_a_read_whose_slots_a_writer_reused_during_the_copy_drops_and_counts_the
         more = b.recv_frames(0.0, limit=lb.RING_SLOTS)
     assert [struct.unpack("<I", f[2])[0] for f in got] == list(range(2, n + 2))
     assert b.stats()["dropped"] == 2
+
+
+def test_send_classic_batch_writes_the_slots_send_batch_writes(bus_factory):
+    """send_classic_batch packs each slot with one struct: byte for byte the slots of send_batch of the Messages."""
+    from mwov_hil.bus import loopback as lb
+
+    a, b = bus_factory(), bus_factory()
+    assert b.recv_batch(0.0) == []
+    frames = [(0x201, bytes(range(8))), (0x7FF, b""), (0x10, bytearray(b"\x01\x02\x03")), (0, b"\xff")]
+
+    def slots() -> list[bytes]:
+        seq = lb._U64.unpack_from(a._mm, lb._SEQ_AT)[0]
+        ats = [lb._SLOTS_AT + (k % lb.RING_SLOTS) * lb._SLOT.size for k in range(seq - len(frames), seq)]
+        return [bytes(a._mm[at + 16:at + lb._SLOT.size]) for at in ats]
+
+    a.send_batch([msg(i, bytes(d)) for i, d in frames])
+    want = slots()
+    for _ in range(lb.RING_SLOTS - len(frames)):  # (the batch reuses slots that held 8-byte frames)
+        a._append(lb._U64.unpack_from(a._mm, lb._SEQ_AT)[0], [lb.pack_classic(0x7AB, b"\xee" * 8)])
+    a.send_classic_batch(frames)
+    assert slots() == want and a.stats()["sent"] == 2 * len(frames)

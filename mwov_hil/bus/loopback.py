@@ -572,7 +572,35 @@ class LoopbackBus(BusABC):
         raises CanOperationError and none is sent."""
         if self._is_shutdown:
             raise CanOperationError("loopback bus is shut down")
-        self._send_packed([pack_classic(i, d) for i, d in frames])
+        checked = []
+        for i, d in frames:  # (all checked before any is sent; each slot then packed by one struct, as send_classic)
+            if type(d) is not bytes:
+                d = bytes(d)
+            if not 0 <= i <= CAN_SFF_MASK or len(d) > 8:
+                pack_classic(i, d)  # (raises its CanOperationError)
+            checked.append((i, d))
+        if not checked:
+            return
+        mm, wfd, token, size = self._mm, self._wfd, self._token, _SLOT_SIZE
+        pack = _CLASSIC_SLOT.pack_into
+        with self._send_lock:
+            if self._is_shutdown:
+                raise CanOperationError("loopback bus is shut down")
+            flock(wfd, LOCK_EX)
+            try:
+                seq = _U64.unpack_from(mm, _SEQ_AT)[0]
+                for i, d in checked:
+                    pack(mm, _SLOTS_AT + (seq % RING_SLOTS) * size, seq + 1, time_ns(), token, CAN_MTU, i, len(d), d)
+                    seq += 1
+                _U64.pack_into(mm, _SEQ_AT, seq)  # (publish: as _append)
+                if _U64.unpack_from(mm, 32)[0] != self._gen:
+                    self._refresh_peers()
+                peers = self._to_ring() if self._peers else None
+            finally:
+                flock(wfd, LOCK_UN)
+            if peers:
+                self._ring_doorbells(peers)
+        self._sent += len(checked)
 
     def send_classic(self, can_id: int, data: bytes) -> None:
         """`send_classic_batch(((can_id, data),))`: one classic 11-bit data frame (the controller's command, every
