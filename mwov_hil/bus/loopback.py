@@ -16,7 +16,10 @@ Design: a wire, not a mesh
     one write sequence. `send` takes the ring's lock (flock), stamps the frame (CLOCK_REALTIME, taken
     under the lock: stamps never go backwards along the ring), writes it into the next slot and moves
     the sequence on. So every member reads the same frames in the same order, as every node on a CAN
-    bus sees one order; two members never see two senders interleaved differently.
+    bus sees one order; two members never see two senders interleaved differently. A reader takes no
+    lock: it copies the slots below the published sequence, then reads the sequence again; a slot a
+    writer may have reused meanwhile (a reader RING_SLOTS - 1 frames behind) is dropped and counted as
+    a reader falling behind loses frames (below).
   * Each slot holds exactly Linux's `struct can_frame` (16 bytes) or `struct canfd_frame` (72 bytes),
     the layout SocketCAN reads and writes, beside its stamp and its sender.
   * Each member has a row in the ring's member table (pid, read position, how far behind it may fall,
