@@ -4,6 +4,7 @@ hold budget, and drive-check's certificate."""
 
 from __future__ import annotations
 
+import re
 import struct
 import subprocess
 import sys
@@ -107,7 +108,9 @@ def test_run_with_too_many_holds_ends_non_zero(tmp_path):
     last = p.stderr.strip().splitlines()[-1]
     print(p.stderr)
     assert p.returncode == 1
-    assert "were zero-torque holds, above the 1 % a run may hold" in last
+    # (where some holds coincided with host stalls of a busy machine the line says how many, and counts the rest)
+    assert re.search(r"were zero-torque holds( \(\d+ of \d+ hold events coincided with host stalls\))?, above the "
+                     r"1 % a run may hold", last), last
 
 
 @pytest.mark.slow

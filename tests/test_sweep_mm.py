@@ -114,8 +114,10 @@ def _avx2() -> bool:
 @needs_numba
 @pytest.mark.skipif(not _avx2(), reason="the vector loops are AVX2 (ymm) code on a CPU that has it")
 def test_member_loops_compile_to_vector_code():
-    """The member loops are AVX2 code: numba's assembly of a fresh compile (the cached engine keeps none) has
-    packed (ymm) multiplies, divisions (ftanh, the plant's 1 / (1 + delta)) and roundings (fexp's 2^k)."""
+    """The member loops are vector code: numba's assembly of a fresh compile (the cached engine keeps none) has
+    packed multiplies, divisions (ftanh, the plant's 1 / (1 + delta)) and roundings (fexp's 2^k) on 256-bit
+    (ymm: AVX2) or 512-bit (zmm: where LLVM takes AVX-512 for a loop) registers. Rounding has no 512-bit
+    vroundpd: AVX-512's is vrndscalepd."""
     import numba
 
     scs = study(2, 0.01)
@@ -127,8 +129,8 @@ def test_member_loops_compile_to_vector_code():
         fn(p, s0.copy(), pk["e"], pk["times"], pk["shapes"], pk["mt"], pk["gn"], pk["tables"], pk["dt"], pk["sub"],
            1.0, 1.0, np.zeros((2, 20)), True)
     asm = "\n".join(fn.inspect_asm().values())
-    for op in ("vmulpd", "vdivpd", "vroundpd"):
-        assert re.search(rf"\b{op}\s+[^\n]*ymm", asm), op
+    for ops in (("vmulpd",), ("vdivpd",), ("vroundpd", "vrndscalepd")):
+        assert any(re.search(rf"\b{op}\s+[^\n]*[yz]mm", asm) for op in ops), ops
 
 
 @pytest.mark.slow
