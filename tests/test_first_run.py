@@ -12,7 +12,10 @@ import sys
 
 import pytest
 
-pytestmark = [pytest.mark.realtime, pytest.mark.slow]
+from mwov_hil.control import compiled
+
+pytestmark = [pytest.mark.realtime, pytest.mark.slow,
+              pytest.mark.skipif(not compiled.available("nnasmc-ripple"), reason="numba is not installed: no kernels")]
 
 
 def test_first_run_after_install_compiles_before_the_loop(tmp_path):
