@@ -111,7 +111,7 @@ def _fill_words(mt: np.ndarray, n: int, out: np.ndarray) -> None:
         i0 = mt[624]
         take = min(624 - i0, n - done)
         # unsigned indices: a signed one gets numba's negative-index wrap per element, which LLVM vectorised
-        # into a gather and a scatter (12 % of the fast engine's time on AVX-512); these are never negative
+        # into a gather and a scatter (12 % of the fast engine's own samples on AVX-512); these are never negative
         for i in range(take):
             y = mt[np.uint64(i0 + i)]
             y ^= y >> 11
@@ -280,7 +280,7 @@ def _env_v(t: float, shape: float, amp: float, freq: float, phase: float, ukind:
            ufg: float) -> tuple[float, float, float]:
     """compiled._env (tau, 1 + delta_M, friction) of one member from its row's values, the same operations in the
     same order. Scalars only: a helper that takes an array, inlined into a loop over the members, costs an atomic
-    incref and decref of it per member (numba's NRT; ~25 % of the fast engine's CPU when it was so)."""
+    incref and decref of it per member (numba's NRT: ~23 % of the fast kernel's samples when it was so)."""
     sn = math.sin(freq * t + phase) if amp != 0.0 else 0.0
     delta = 0.0
     if ukind >= 0 and not (t < ustart or t > uend):
