@@ -24,7 +24,8 @@ no name in /dev/shm, so nothing is left behind whoever dies): a header and, per 
 answers "did the host stall between wall times t0 and t1, for how long". The monitor exits when its
 parent does.
 
-Cost: one wake-up per ms per CPU, about 1-2 % of a core each here.
+Cost: one wake-up per ms per CPU: 0.049 cores for two CPUs here at SCHED_FIFO (bench/bench_bus.py), about 0.035
+for the one thread it had before.
 """
 
 from __future__ import annotations
