@@ -44,7 +44,9 @@ def test_monitor_records_a_stall_and_answers_for_a_window(mon):
     assert len(got) == 1, mon.stalls()
     s = got[0]
     assert s.ms >= 59.0 - 1.0  # stopped for 60 ms; its last deadline was at most 1 ms before the stop
-    assert t0 - 2_000_000 <= s.start_ns <= t1 and s.end_ns >= t1 - 1_000_000
+    # it began by the stop (a deadline within a period of it) and lasted to the resume; it may begin earlier
+    # where the host had just stalled one CPU on its own, a stall the stop's then joins (merge)
+    assert s.start_ns <= t0 + 2_000_000 and s.end_ns >= t1 - 1_000_000
     assert mon.longest_between(t0, t1) == pytest.approx(s.ms)
     assert mon.stalls_between(t1 + 200_000_000, t1 + 300_000_000) == []  # another window: nothing
     sm = mon.summary()
