@@ -183,8 +183,17 @@ def test_split_by_size(tmp_path):
     summary, run_dir, _ = _run(tmp_path, 4.0, split_mb=0.5)
     parts = sorted(run_dir.glob("*.part*.mcap"))
     assert len(parts) >= 3
+    from mcap.reader import make_reader
+
     for p in parts[:-1]:  # rolled at the first cycle boundary after 0.5 MB
-        assert 0.5e6 <= p.stat().st_size <= 0.5e6 + 200_000, (p.name, p.stat().st_size)
+        assert p.stat().st_size >= 0.5e6, (p.name, p.stat().st_size)
+        with open(p, "rb") as f:
+            starts = sorted(ci.chunk_start_offset for ci in make_reader(f).get_summary().chunk_indexes)
+        # The size counts closed chunks, and the writer closes one per drain (50 ms of wall clock: a lockstep run
+        # goes faster than real time, and a loaded machine makes a drain late and large), so a part can end a whole
+        # drain past 0.5 MB. What holds: the part rolled once its chunks reached 0.5 MB, with at most the rest of
+        # that cycle in one more chunk after them.
+        assert sum(1 for x in starts if x >= 0.5e6) <= 1, (p.name, p.stat().st_size, starts)
     rep = json.loads(_cli(["analyze", "--json", str(run_dir)]).stdout)[0]
     assert rep["timing"]["cycles"] == summary["timing"]["cycles"] == 4000
 
