@@ -106,3 +106,15 @@ def test_product_mode_tells_plain_from_fused_sums():
     assert jit.product_mode(x, k, fused) == 1.0
     with pytest.raises(jit.KernelUnavailable):
         jit.product_mode(x, k, fused + 1e-9)
+
+
+def test_the_rbf_layer_readies_libm_exp_when_it_is_built(monkeypatch):
+    """The RBF layer decides libm's exp (and loads or compiles its loop) when it is built, not in its first
+    evaluate: that would be the first 1 ms cycle of a HIL run on the Python reference."""
+    from mwov_hil.control.rbf import RBFLayer
+
+    monkeypatch.setattr(libm, "_NUMPY_IS_LIBM", {})
+    RBFLayer(np.zeros((9, 2)), 0.5, rows=4, bias=True)
+    assert "exp" in libm._NUMPY_IS_LIBM
+    if not libm._NUMPY_IS_LIBM["exp"] and libm._LOOPS:
+        assert libm._LOOPS["exp"].signatures  # (compiled or loaded already)

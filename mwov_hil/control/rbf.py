@@ -33,6 +33,9 @@ class RBFLayer:
         self.xa = np.zeros((rows, self.n + 2))  # augmented inputs [x, 1, |x|^2]
         self.xa[:, self.n] = 1.0
         self.h = np.zeros((rows, self.width))
+        # libm's exp decided (and, where numpy's is not libm's, its loop compiled or loaded) now, not in the
+        # first 1 ms cycle of a HIL run on the Python reference (a compile there stops the drivers)
+        libm.exp(np.zeros(1))
 
     def set_row(self, i: int, x: "list[float]") -> None:
         """Convenience (not hot path): write input row i."""
