@@ -220,8 +220,9 @@ def test_run_stops_on_sigusr1_resumes_on_sigusr2_and_the_log_analyze_and_report_
 
     from mwov_hil.cli.main import main
 
+    # 10 s of run time, far more than the signals' 0.8 s of waits: a lockstep run outpaces the clock
     p = subprocess.Popen([sys.executable, "-m", "mwov_hil", "run", "-s", "first-motion", "--lockstep", "--duration",
-                          "2", "--log-dir", str(tmp_path), "--no-keys", "--soft-start", "0.2", "--json"],
+                          "10", "--log-dir", str(tmp_path), "--no-keys", "--soft-start", "0.2", "--json"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=dict(os.environ, PYTHONUNBUFFERED="1"))
     lines: list[str] = []
@@ -340,8 +341,10 @@ def test_the_terminal_keys_stop_and_reset_a_run_on_a_real_tty(tmp_path):
         os.setsid()
         fcntl.ioctl(0, termios.TIOCSCTTY, 0)
 
+    # 10 s of run time: a lockstep run outpaces the clock (1.5 s ran in 0.7 s on a quiet VM, and ended before the key
+    # reached it), so the run must outlast the keys by far, whatever the machine's speed
     p = subprocess.Popen([sys.executable, "-m", "mwov_hil", "run", "-s", "first-motion", "--lockstep", "--duration",
-                          "1.5", "--no-log"], stdin=slave, stdout=subprocess.PIPE, preexec_fn=own_terminal,
+                          "10", "--no-log"], stdin=slave, stdout=subprocess.PIPE, preexec_fn=own_terminal,
                          stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     lines: list[str] = []
 
