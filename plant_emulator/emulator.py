@@ -597,6 +597,11 @@ class PlantEmulator:
         period_status = self.devices.status_period_s or 1.0 / self.cfg.status_rate_hz
         was_running = False
         dev = self.devices
+        # the loopback bus: a plain classic frame as (stamp ns, CAN ID, data), with no Message nor python-can's recv
+        # around our bus's (the command of every step); any other bus, and any other frame, as a Message
+        recv = getattr(self.bus, "recv_frame", None) if self._recv_frames is not None else None
+        if recv is None:
+            recv = self.bus.recv
         while not self._stop:
             now = clock()
             if duration_s is not None and now - t0 > duration_s:
@@ -604,11 +609,27 @@ class PlantEmulator:
             if now >= next_status:
                 dev.send_status()
                 next_status = now + period_status
-            msg = self.bus.recv(min(0.02, max(0.0, next_status - now)))
+            msg = recv(min(0.02, max(0.0, next_status - now)))
             if msg is None:
                 continue
             self.frames_rx += 1
-            was_running = self._lockstep_frame(msg, clock(), was_running)
+            if type(msg) is tuple:
+                was_running = self._lockstep_raw(msg, clock(), was_running)
+            else:
+                was_running = self._lockstep_frame(msg, clock(), was_running)
+
+    def _lockstep_raw(self, item: tuple[int, int, bytes], now: float, was_running: bool) -> bool:
+        """`_lockstep_frame` of a plain classic data frame given as (stamp ns, CAN ID, data): a torque command while
+        the drivers run straight to the compiled period (the checks `_lockstep_frame` makes hold for it), any other
+        as the Message the bus would have given."""
+        _ts, can_id, data = item
+        dev = self.devices
+        if self._compiled and was_running and can_id == WHEEL_TORQUE_CMD_ID and dev.running:
+            got = dev.period_compiled(self.plant, self.dt, data, now)  # type: ignore[attr-defined]
+            if got is not None:
+                self._answer_stepped(*got)
+            return dev.running
+        return self._lockstep_frame(self.bus.frame_message(*item), now, was_running)  # type: ignore[union-attr]
 
     def _lockstep_frame(self, msg: can.Message, now: float, was_running: bool) -> bool:
         """One received frame in lockstep (`was_running`: the drivers ran before it); returns whether they run now."""

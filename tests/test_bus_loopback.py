@@ -26,6 +26,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from proc_guard import python_m_with_sigint
 
+from mwov_hil.bus import futex
 from mwov_hil.bus.loopback import (
     CAN_MTU,
     CANFD_MTU,
@@ -296,11 +297,17 @@ def test_send_batch_is_the_frames_in_order_with_one_doorbell(bus_factory):
     assert a.stats()["sent"] == 5
 
 
+def _doorbell_waits(b: can.BusABC) -> can.BusABC:
+    """`b` waits by select on its doorbell, as where there is no futex (another OS, MWOV_LOOPBACK_WAIT=select)."""
+    b._waiter = None
+    return b
+
+
 def test_a_waiting_receive_drains_the_doorbells_only_after_it_woke(bus_factory):
     """Before its select a timed receive with nothing new in the ring leaves the doorbells to the select
     (one syscall fewer per cycle); after the wake it drains them, and a stale doorbell (for a frame already
     read) does not make the next wait spin. A receive with timeout 0 drains as before (fileno() users)."""
-    a, b = bus_factory(), bus_factory()
+    a, b = bus_factory(), _doorbell_waits(bus_factory())
     assert b.recv(0.0) is None  # (b reads from now on: it gets doorbells)
     drains = [0]
     real = b._drain_doorbells
@@ -333,25 +340,33 @@ def _doorbell_pending(b: can.BusABC) -> bool:
     return bool(select.select([b._sock], [], [], 0)[0])
 
 
-def test_a_member_that_only_polls_is_not_rung_until_it_waits_again(bus_factory):
+@pytest.mark.parametrize("wait", ["futex", "select"])
+def test_a_member_that_only_polls_is_not_rung_until_it_waits_again(bus_factory, wait):
     """A real-time loop reads at its own ticks (recv(0)): after QUIET_AFTER such polls its row is marked
     quiet and senders stop ringing its doorbell (a sendto nobody waits for, and two recv syscalls to drain
-    it, every batch on each side). Every frame still arrives; a wait clears the mark first and is rung."""
+    it, every batch on each side) or waking the futex word. Every frame still arrives; a wait clears the mark
+    first and is woken: by the futex word where it waits on it, else by its doorbell."""
+    if wait == "futex" and not futex.AVAILABLE:
+        pytest.skip("no futex on this platform")
     a, b = bus_factory(), bus_factory()
+    if wait == "select":
+        _doorbell_waits(b)
     rung: list[list[int]] = []
-    real = a._ring_doorbells
+    woke: list[bool] = []
+    real = a._ring
 
-    def recording(peers):
-        rung.append([row for row, _ in peers])
-        real(peers)
+    def recording(ring):
+        rung.append([row for row, _ in ring[0]])
+        woke.append(ring[1])
+        real(ring)
 
-    a._ring_doorbells = recording
+    a._ring = recording
     assert b.recv(0.0) is None  # (b reads from now on)
     for _ in range(QUIET_AFTER):
         assert b.recv(0.0) is None
     a.send(msg(0x123))
     a.send_batch([msg(0x124), msg(0x125)])
-    assert rung == [[], []]  # b was not rung...
+    assert rung == [[], []] and woke == [False, False]  # b was not rung...
     assert not _doorbell_pending(b)
     assert [m.arbitration_id for m in b.recv_batch(0.0)] == [0x123, 0x124, 0x125]  # ...and missed nothing
     got: list = []
@@ -364,7 +379,11 @@ def test_a_member_that_only_polls_is_not_rung_until_it_waits_again(bus_factory):
     finally:
         t.join()
     assert got[0] is not None and got[0].arbitration_id == 0x126
-    assert rung[-1] == [b._row]  # a waiting member is rung
+    if wait == "select":
+        assert rung[-1] == [b._row] and not woke[-1]  # a waiting member is rung
+    else:
+        assert rung[-1] == [] and woke[-1]  # a waiting member is woken on the word, its doorbell left alone
+        assert not _doorbell_pending(b)
 
 
 def test_a_member_that_handed_out_fileno_is_always_rung(bus_factory):
@@ -377,13 +396,13 @@ def test_a_member_that_handed_out_fileno_is_always_rung(bus_factory):
     assert b.recv(0.0).arbitration_id == 0x123
 
 
-def test_a_member_of_an_older_version_that_rings_everyone_costs_a_quiet_member_nothing(bus_factory):
-    """An older member ignores the quiet mark and rings: the quiet member's doorbells pile up unread while it
-    polls (the queue's limit only makes the sender skip them), and its next wait drains them once."""
-    a, b = bus_factory(), bus_factory()
+def test_a_sender_that_rings_everyone_costs_a_quiet_member_nothing(bus_factory):
+    """A sender that ignores the quiet mark and rings every reader: the quiet member's doorbells pile up unread
+    while it polls (the queue's limit only makes the sender skip them), and its next wait drains them once."""
+    a, b = bus_factory(), _doorbell_waits(bus_factory())
     for _ in range(QUIET_AFTER + 1):
         b.recv(0.0)
-    a._to_ring = lambda: list(a._peers.items())  # the older sender
+    a._to_ring = lambda: (list(a._peers.items()), False)  # rings every reader
     for i in range(50):
         a.send(msg(0x100 + i))
         assert b.recv(0.0).arbitration_id == 0x100 + i

@@ -26,6 +26,15 @@ Design: a wire, not a mesh
     FD or not) and a Unix datagram socket bound in the channel directory. The socket is only a
     doorbell: after a frame, the sender sends one byte to every other member so a waiting `recv` (or
     `select` on `fileno()`) wakes. A full doorbell queue means a wake-up is already pending.
+  * A member that waits in our own `recv` with a timeout (not on `fileno()`) on Linux does not sleep on its
+    socket: it marks its row as waiting on the ring's futex word (the low 32 bits of the write sequence) and
+    sleeps in FUTEX_WAIT until the sequence moves; a sender that finds such a reader after publishing its
+    frames makes one FUTEX_WAKE for all of them instead of a datagram to each. Why: the datagram's wake-up is a
+    select, the datagram's recv and a recv to find the queue empty on the reader's side, and the kernel's
+    socket work on both; the futex is one syscall a side (tests and bench/bench_bus_hot.py show the two).
+    The mark is set once, with the readers' lock taken after it (as the quiet mark is cleared, below), so a
+    sender either sees it or published before the reader's next look at the ring. Elsewhere, and for a member
+    that handed out `fileno()`, the doorbell is as below.
   * A member that only polls (`recv(0)`, three times in a row: a real-time loop that reads at its own
     ticks) is marked quiet in its row and is not rung: the doorbell would wake nobody, and its send
     and its drain were three syscalls per batch on each side. Before it waits again (`recv` with a
@@ -81,6 +90,8 @@ from can import BusABC, CanInitializationError, CanOperationError, Message
 from can.typechecking import AutoDetectedConfig, CanFilters
 from can.util import CAN_FD_DLC
 
+from mwov_hil.bus import futex
+
 INTERFACE = "loopback"
 
 # <linux/can.h>
@@ -99,7 +110,9 @@ _SPECIAL = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG  # not a classic 11-bit da
 # The ring file: a header, the member table, the slots (all little-endian, native alignment not needed)
 RING_SLOTS = 8192  # ~1.6 s of the emulator's traffic at 1 kHz; the most any member may lag
 MAX_MEMBERS = 64
-RING_MAGIC, RING_VERSION = 0x424C574D, 1  # "MWLB"
+#: version 2: readers may wait on the futex word instead of their doorbell (_F_FUTEX), which a sender of version 1
+#: would not wake; the two cannot share a channel
+RING_MAGIC, RING_VERSION = 0x424C574D, 2  # "MWLB"
 _RING_HEAD = struct.Struct("<IIIIIIQQ")  # magic, version, slots, slot size, members, pad, write_seq, generation
 _SEQ_AT = 24
 _MEMBER = struct.Struct("<IIQII8x")  # pid (0: free), token, read_seq, max lag, flags (1: FD)
@@ -117,6 +130,10 @@ flock, LOCK_EX, LOCK_UN, time_ns = fcntl.flock, fcntl.LOCK_EX, fcntl.LOCK_UN, ti
 _F_FD = 1
 _F_READING = 2
 _F_QUIET = 8  # polls at its own ticks: do not ring its doorbell (see the module docstring)
+_F_FUTEX = 16  # waits on the ring's futex word: a sender wakes that word, not its doorbell (module docstring)
+#: the longest one futex sleep (a wait goes on after it): a thread waiting with no timeout on a bus another thread
+#: shuts down, which wakes the word first, still looks at the flag this often if the wake came too early
+FUTEX_CHUNK_S = 0.25
 _FLAGS_AT = 20  # the flags word in a member row (a u32: one aligned store through a memoryview)
 #: zero-timeout receives in a row after which a member stops being rung
 QUIET_AFTER = 3
@@ -363,6 +380,9 @@ class LoopbackBus(BusABC):
         self._pinned = False  # fileno() was handed out: always rung
         self._zero_polls = 0
         self._words: memoryview | None = None  # the map as u32 words (the flags: atomic stores and loads)
+        self._futex_addr: Any = None  # the ring's futex word (the write sequence's low half) where futexes work
+        self._futex_on = False  # our row says: wake the futex word for us, not the doorbell
+        self._waiter = futex.Waiter() if futex.AVAILABLE else None
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self._wfd = self._rfd = -1
         try:
@@ -414,6 +434,9 @@ class LoopbackBus(BusABC):
                                          f"({RING_BYTES}); a member of another mwov-hil version holds the channel?")
         self._mm = mm = mmap.mmap(self._wfd, RING_BYTES)
         self._words = memoryview(mm).cast("I")
+        if futex.AVAILABLE:
+            # (the word at _SEQ_AT changes whenever the sequence's low 32 bits do, whatever the byte order)
+            self._futex_addr = futex.address(mm, _SEQ_AT)
         if fresh:
             _RING_HEAD.pack_into(mm, 0, RING_MAGIC, RING_VERSION, RING_SLOTS, _SLOT.size, MAX_MEMBERS, 0, 0, 0)
         else:
@@ -547,7 +570,7 @@ class LoopbackBus(BusABC):
                         self._append(seq, (frame,))
                         written = True
                     self._refresh_peers()
-                    peers = self._to_ring()
+                    ring = self._to_ring()
                 finally:
                     fcntl.flock(wfd, fcntl.LOCK_UN)
                 if written:
@@ -557,7 +580,8 @@ class LoopbackBus(BusABC):
                     raise CanOperationError(f"loopback bus: no room on channel '{self.channel}': a member is its "
                                             f"backlog behind (waited {timeout} s)", errno.ENOBUFS)
                 time.sleep(0.0002)
-            self._ring_doorbells(peers)
+            self._ring(ring)
+        self._skip_own(seq, seq + 1)
         self._sent += 1
 
     def send_batch(self, msgs: list[Message]) -> None:
@@ -591,18 +615,19 @@ class LoopbackBus(BusABC):
                 raise CanOperationError("loopback bus is shut down")
             flock(wfd, LOCK_EX)
             try:
-                seq = _U64.unpack_from(mm, _SEQ_AT)[0]
+                seq = first = _U64.unpack_from(mm, _SEQ_AT)[0]
                 for i, d in checked:
                     pack(mm, _SLOTS_AT + (seq % RING_SLOTS) * size, seq + 1, time_ns(), token, CAN_MTU, i, len(d), d)
                     seq += 1
                 _U64.pack_into(mm, _SEQ_AT, seq)  # (publish: as _append)
                 if _U64.unpack_from(mm, 32)[0] != self._gen:
                     self._refresh_peers()
-                peers = self._to_ring() if self._peers else None
+                ring = self._to_ring() if self._peers else None
             finally:
                 flock(wfd, LOCK_UN)
-            if peers:
-                self._ring_doorbells(peers)
+            if ring is not None:
+                self._ring(ring)
+        self._skip_own(first, seq)
         self._sent += len(checked)
 
     def send_classic(self, can_id: int, data: bytes) -> None:
@@ -628,11 +653,12 @@ class LoopbackBus(BusABC):
                 _U64.pack_into(mm, _SEQ_AT, seq + 1)  # (publish: as _append)
                 if _U64.unpack_from(mm, 32)[0] != self._gen:
                     self._refresh_peers()
-                peers = self._to_ring() if self._peers else None
+                ring = self._to_ring() if self._peers else None
             finally:
                 flock(wfd, LOCK_UN)
-            if peers:
-                self._ring_doorbells(peers)
+            if ring is not None:
+                self._ring(ring)
+        self._skip_own(seq, seq + 1)
         self._sent += 1
 
     def _send_packed(self, frames: list[bytes]) -> None:
@@ -644,13 +670,32 @@ class LoopbackBus(BusABC):
                 raise CanOperationError("loopback bus is shut down")
             fcntl.flock(wfd, fcntl.LOCK_EX)
             try:
-                self._append(_U64.unpack_from(mm, _SEQ_AT)[0], frames)
+                seq = _U64.unpack_from(mm, _SEQ_AT)[0]
+                self._append(seq, frames)
                 self._refresh_peers()
-                peers = self._to_ring()
+                ring = self._to_ring()
             finally:
                 fcntl.flock(wfd, fcntl.LOCK_UN)
-            self._ring_doorbells(peers)
+            self._ring(ring)
+        self._skip_own(seq, seq + len(frames))
         self._sent += len(frames)
+
+    def _skip_own(self, before: int, after: int) -> None:
+        """Our own frames were just published at sequence numbers before .. after - 1: a reader that had read every
+        frame up to them moves past them now instead of copying them back at its next read only to leave them out
+        (the emulator's four to eight frames a period, the controller's command). Not with receive_own_messages,
+        not before the first read (its start is decided there), not while our receive runs in another thread."""
+        if self.receive_own_messages or self._read_seq != before or not self._filled:
+            return
+        lock = self._recv_lock
+        if not lock.acquire(False):
+            return
+        try:
+            if self._read_seq == before:
+                self._read_seq = after
+                _U64.pack_into(self._mm, _MEMBERS_AT + self._row * _MEMBER.size + 8, after)
+        finally:
+            lock.release()
 
     def _append(self, seq: int, frames: Sequence[bytes]) -> None:
         """Write `frames` into the slots from sequence number `seq` on, then publish the new sequence
@@ -661,14 +706,48 @@ class LoopbackBus(BusABC):
             seq += 1
         _U64.pack_into(mm, _SEQ_AT, seq)
 
-    def _to_ring(self) -> list[tuple[int, tuple[int, socket.socket]]]:
-        """The peers to ring for a frame just published: every reader not marked quiet (read under the writers'
-        lock, after the new sequence: see the module docstring for why no wake-up is lost)."""
+    def _to_ring(self) -> tuple[list[tuple[int, tuple[int, socket.socket]]], bool]:
+        """Whom to wake for a frame just published: the doorbells of every reader not marked quiet nor waiting on
+        the futex word, and whether any reader not marked quiet waits on that word (read under the writers' lock,
+        after the new sequence: see the module docstring for why no wake-up is lost)."""
         w = self._words
         assert w is not None
         at = (_MEMBERS_AT + _FLAGS_AT) >> 2
         step = _MEMBER.size >> 2
-        return [p for p in self._peers.items() if not w[at + p[0] * step] & _F_QUIET]
+        out = []
+        wake = False
+        for p in self._peers.items():
+            f = w[at + p[0] * step]
+            if f & _F_QUIET:
+                continue
+            if f & _F_FUTEX:
+                wake = True
+            else:
+                out.append(p)
+        return out, wake
+
+    def _ring(self, ring: tuple[list[tuple[int, tuple[int, socket.socket]]], bool]) -> None:
+        """Wake whom `_to_ring` found (under the send lock, after the ring's lock is released)."""
+        peers, wake = ring
+        if peers:
+            self._ring_doorbells(peers)
+        if wake:
+            futex.wake(self._futex_addr)
+
+    def _set_futex(self, on: bool) -> None:
+        """Mark our row as waiting on the futex word (senders wake the word, not our doorbell) or not, then take the
+        readers' lock once as `_set_quiet` does: a sender that published before it is seen by the look at the ring
+        that follows, one after it reads the new mark."""
+        w = self._words
+        assert w is not None
+        self._start_reading()
+        i = (_MEMBERS_AT + self._row * _MEMBER.size + _FLAGS_AT) >> 2
+        w[i] = (w[i] | _F_FUTEX) if on else (w[i] & ~_F_FUTEX)
+        self._futex_on = on
+        fcntl.flock(self._rfd, fcntl.LOCK_SH)
+        fcntl.flock(self._rfd, fcntl.LOCK_UN)
+        if on:
+            self._drain_doorbells()  # (rung before the mark: nobody selects on them now)
 
     def _set_quiet(self, quiet: bool) -> None:
         """Mark our row quiet (senders stop ringing us) or not. Clearing it is followed by the readers' lock: a
@@ -845,8 +924,10 @@ class LoopbackBus(BusABC):
         if msg is None:
             if not woken and self._filled and _U64.unpack_from(self._mm, _SEQ_AT)[0] == self._read_seq:
                 return None
-            if not self._quiet:  # (nobody rings a quiet member; a stale doorbell is drained after its next wake)
-                self._drain_doorbells()  # first: a doorbell rung after this is for a frame the ring now holds
+            # (nobody rings a quiet member, nor one waiting on the futex word; a stale doorbell is drained after its
+            # next wake) first: a doorbell rung after this is for a frame the ring now holds
+            if not self._quiet and not self._futex_on:
+                self._drain_doorbells()
             self._fill()
             msg = self._next(raw)
         return msg
@@ -869,6 +950,10 @@ class LoopbackBus(BusABC):
             if msg is not None or timeout == 0:
                 return msg, True
             end = None if timeout is None else time.monotonic() + timeout
+            if self._waiter is not None and not self._pinned:
+                if not self._futex_on:
+                    self._set_futex(True)
+                return self._wait_futex(end, raw), True
             while not self._is_shutdown:
                 left = None if end is None else end - time.monotonic()
                 if left is not None and left <= 0:
@@ -883,6 +968,28 @@ class LoopbackBus(BusABC):
                 if msg is not None:
                     return msg, True
         return None, True
+
+    def _wait_futex(self, end: float | None, raw: bool) -> Any:
+        """`_recv_internal`'s wait on the futex word (under the receive lock): the next frame, or None at `end`."""
+        words, at, mm, addr, waiter = self._words, _SEQ_AT >> 2, self._mm, self._futex_addr, self._waiter
+        assert words is not None and waiter is not None
+        clock = time.monotonic
+        while not self._is_shutdown:
+            if end is None:
+                left = FUTEX_CHUNK_S
+            else:
+                left = end - clock()
+                if left <= 0:
+                    return None
+                if left > FUTEX_CHUNK_S:
+                    left = FUTEX_CHUNK_S
+            expected = words[at]  # (before the look: a frame published after it changes the word, and the wait
+            if _U64.unpack_from(mm, _SEQ_AT)[0] == self._read_seq:  # returns at once)
+                waiter.wait(addr, expected, left)
+            msg = self._take(True, raw)
+            if msg is not None:
+                return msg
+        return None
 
     def recv_batch(self, timeout: float | None = 0.0, limit: int = 4096) -> list[Message]:
         """Every pending frame (after filters) in one call; waits up to `timeout` s for the first one."""
@@ -919,6 +1026,14 @@ class LoopbackBus(BusABC):
                 out.append(m)
         return out
 
+    def recv_frame(self, timeout: float | None = 0.0) -> Any:
+        """`recv(timeout)` for a reader that wants the bytes (the lockstep plant emulator, every command): a classic
+        11-bit data frame from another member whose DLC is its length, with no filters set, is the tuple (stamp ns,
+        CAN ID, data bytes), as `recv_frames` gives it; any other frame the Message `recv` returns; None when
+        nothing came within `timeout`. The same frame, with the same counts, without python-can's `recv` around
+        it (our receive applies the filters itself) nor a Message built."""
+        return self._recv_internal(timeout, True)[0]
+
     def frame_message(self, stamp_ns: int, can_id: int, data: bytes) -> Message:
         """The Message `recv_batch` would have given for a `recv_frames` tuple (for a reader that needs one)."""
         return classic_message(stamp_ns / 1e9, can_id, True, len(data), data, self._msg_channel)
@@ -936,6 +1051,13 @@ class LoopbackBus(BusABC):
             self._pinned = True
             if self._quiet:
                 self._set_quiet(False)
+            if self._futex_on:
+                self._set_futex(False)
+            if self._pending_at < len(self._pending) or _U64.unpack_from(self._mm, _SEQ_AT)[0] != self._read_seq:
+                try:  # frames no doorbell was rung for (we were quiet or on the futex word): wake the select
+                    self._sock.sendto(b"\x01", self._path)
+                except OSError:
+                    pass
         return self._sock.fileno()
 
     @property
@@ -965,6 +1087,8 @@ class LoopbackBus(BusABC):
         if self._is_shutdown or not getattr(self, "_ready", False):
             return
         super().shutdown()  # the base class first: it stops the periodic tasks, which send through us
+        if self._futex_addr is not None:
+            futex.wake(self._futex_addr)  # (a thread of ours waiting on the word looks at the flag; others wait on)
         with self._send_lock:
             try:
                 fcntl.flock(self._wfd, fcntl.LOCK_EX)
