@@ -362,6 +362,8 @@ def test_a_member_that_only_polls_is_not_rung_until_it_waits_again(bus_factory, 
 
     a._ring = recording
     assert b.recv(0.0) is None  # (b reads from now on)
+    if wait == "futex":
+        assert b.recv(0.001) is None and b._futex_on  # (its row says so from its first wait on)
     for _ in range(QUIET_AFTER):
         assert b.recv(0.0) is None
     a.send(msg(0x123))

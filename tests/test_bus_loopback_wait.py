@@ -243,3 +243,48 @@ def test_recv_frame_is_recv_without_the_message(bus_factory):
     t0 = time.monotonic()
     assert b.recv_frame(0.05) is None
     assert time.monotonic() - t0 >= 0.04
+
+
+class _NoSleep:
+    """A waiter that fails the test if the receive sleeps (it should have spun)."""
+
+    slept = 0
+
+    def wait(self, *args: object) -> None:
+        self.slept += 1
+        time.sleep(0.001)
+
+
+def test_a_short_wait_makes_the_next_one_spin_before_it_sleeps(bus_factory, monkeypatch):
+    """Adaptive spinning: a wait whose frame came within SPIN_NS of its start (by the frame's stamp) makes the next
+    wait watch the ring first, and that one takes its frame without sleeping; a wait in vain (nothing within
+    SPIN_NS) sleeps, and the one after it does not spin. SPIN_NS is made 0.3 s here so that threads on a loaded
+    machine stay inside it."""
+    monkeypatch.setattr(lb, "SPIN_NS", 300_000_000)
+    a, b = bus_factory(), bus_factory()
+    assert b.recv(0.0) is None and not b._spin
+    threading.Timer(0.02, lambda: a.send_classic(0x101, b"\x01")).start()
+    assert b.recv(5.0).arbitration_id == 0x101  # slept (no spin yet), its frame came 20 ms after its start
+    assert b._spin
+    sleeper = _NoSleep()
+    b._waiter = sleeper
+    threading.Timer(0.02, lambda: a.send_classic(0x102, b"\x02")).start()
+    assert b.recv(5.0).arbitration_id == 0x102
+    if futex.AVAILABLE:
+        assert sleeper.slept == 0  # spun: no sleep
+    assert b._spin
+    # a wait in vain: spins 0.3 s, then sleeps; its frame came 0.5 s after the start: the next wait sleeps at once
+    threading.Timer(0.5, lambda: a.send_classic(0x103, b"\x03")).start()
+    assert b.recv(5.0).arbitration_id == 0x103
+    assert not b._spin
+    # a spin never outlasts the receive's timeout
+    b._spin = True
+    t0 = time.monotonic()
+    assert b.recv(0.02) is None
+    assert time.monotonic() - t0 < 0.25
+
+
+def test_spinning_is_off_with_spin_us_0():
+    out = subprocess.run([PY, "-c", "from mwov_hil.bus import loopback; print(loopback.SPIN_NS)"],
+                         env={**os.environ, "MWOV_LOOPBACK_SPIN_US": "0"}, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "0"
