@@ -613,10 +613,13 @@ class PlantEmulator:
             if msg is None:
                 continue
             self.frames_rx += 1
-            if type(msg) is tuple:
-                was_running = self._lockstep_raw(msg, clock(), was_running)
-            else:
-                was_running = self._lockstep_frame(msg, clock(), was_running)
+            was_running = self._lockstep_take(msg, clock(), was_running)
+
+    def _lockstep_take(self, item: can.Message | tuple[int, int, bytes], now: float, was_running: bool) -> bool:
+        """One received frame in lockstep, a Message or the loopback bus's (stamp ns, CAN ID, data) of `recv_frame`."""
+        if type(item) is tuple:
+            return self._lockstep_raw(item, now, was_running)
+        return self._lockstep_frame(item, now, was_running)  # type: ignore[arg-type]
 
     def _lockstep_raw(self, item: tuple[int, int, bytes], now: float, was_running: bool) -> bool:
         """`_lockstep_frame` of a plain classic data frame given as (stamp ns, CAN ID, data): a torque command while

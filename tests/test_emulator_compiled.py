@@ -102,7 +102,9 @@ def _stream(seed: int, n: int) -> list[tuple[float, int, list[can.Message]]]:
 def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], mode: str = "calls") -> tuple:
     """`mode` "calls": drain, tick, step and answer; "loop": each period as the real-time loop runs it (`_period`:
     with the compiled period on the loopback bus, one compiled call for a period whose one frame is a torque
-    command); "lockstep": each frame as the lockstep loop takes it (`_lockstep_frame`)."""
+    command); "lockstep": each frame as the lockstep loop takes it (`_lockstep_frame`); "lockstep-bus": each frame
+    sent on the bus and taken as the lockstep loop takes it there (`recv_frame`, then `_lockstep_take`: a plain
+    classic frame as bytes, the others as Messages)."""
     base = tempfile.mkdtemp(prefix="emc-")
     eb = can.Bus(interface="loopback", channel="c", base_dir=base)
     hb = can.Bus(interface="loopback", channel="c", base_dir=base, backlog=4000)
@@ -110,7 +112,7 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], mod
     events: list[str] = []
     try:
         emu = PlantEmulator(eb, load_scenario("case2"), EmulatorConfig(compiled_period=compiled,
-                                                                        lockstep=mode == "lockstep"),
+                                                                        lockstep=mode.startswith("lockstep")),
                             on_event=events.append)
         assert emu._compiled is compiled  # (both paths really run)
         hb.recv_batch(0.0)
@@ -128,6 +130,14 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], mod
                 for m in frames:
                     emu.frames_rx += 1
                     running = emu._lockstep_frame(m, now, running)
+            elif mode == "lockstep-bus":
+                done = None
+                for m in frames:
+                    hb.send(m)
+                    item = eb.recv_frame(0.0)
+                    assert item is not None
+                    emu.frames_rx += 1
+                    running = emu._lockstep_take(item, now, running)
             elif mode == "loop":
                 for m in frames:
                     hb.send(m)
@@ -159,7 +169,8 @@ def _run(compiled: bool, stream: list[tuple[float, int, list[can.Message]]], mod
         shutil.rmtree(base, ignore_errors=True)
 
 
-@pytest.mark.parametrize("seed,mode", [(1, "calls"), (2, "calls"), (3, "loop"), (4, "loop"), (5, "lockstep")])
+@pytest.mark.parametrize("seed,mode", [(1, "calls"), (2, "calls"), (3, "loop"), (4, "loop"), (5, "lockstep"),
+                                       (6, "lockstep-bus")])
 def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(seed, mode):
     stream = _stream(seed, 1500)
     py, jit = _run(False, stream, mode), _run(True, stream, mode)
@@ -171,7 +182,7 @@ def test_the_compiled_period_answers_a_random_stream_as_the_python_period_does(s
     # watchdog there) and lost frames
     assert all(counts[x] > 0 for x in ("accepted", "bad_crc", "stale", "out_of_order", "wrong_dlc", "unknown_id",
                                        "skipped"))
-    assert py[3] > 0 and py[5] > 0 and (py[6] > 0 or mode == "lockstep") and py[12] is not None
+    assert py[3] > 0 and py[5] > 0 and (py[6] > 0 or mode.startswith("lockstep")) and py[12] is not None
     assert any(lim for _, _, _, lim, _ in py[11]) or any(st != DriverState.ENABLED for st, *_ in py[11])
 
 
