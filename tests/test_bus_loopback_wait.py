@@ -255,16 +255,27 @@ class _NoSleep:
         time.sleep(0.001)
 
 
-def test_a_short_wait_makes_the_next_one_spin_before_it_sleeps(bus_factory, monkeypatch):
-    """Adaptive spinning: a wait whose frame came within SPIN_NS of its start (by the frame's stamp) makes the next
-    wait watch the ring first, and that one takes its frame without sleeping; a wait in vain (nothing within
-    SPIN_NS) sleeps, and the one after it does not spin. SPIN_NS is made 0.3 s here so that threads on a loaded
-    machine stay inside it."""
+def test_short_waits_in_a_row_make_the_next_one_spin_before_it_sleeps(bus_factory, monkeypatch):
+    """Adaptive spinning: SPIN_AFTER waits in a row whose frame came within SPIN_NS of their start (by the frame's
+    stamp) make the next wait watch the ring first, and that one takes its frame without sleeping; a long wait
+    between them starts the count again; a wait in vain (nothing within SPIN_NS) sleeps, and the ones after it do
+    not spin. SPIN_NS is made 0.3 s here so that threads on a loaded machine stay inside it."""
     monkeypatch.setattr(lb, "SPIN_NS", 300_000_000)
     a, b = bus_factory(), bus_factory()
     assert b.recv(0.0) is None and not b._spin
-    threading.Timer(0.02, lambda: a.send_classic(0x101, b"\x01")).start()
-    assert b.recv(5.0).arbitration_id == 0x101  # slept (no spin yet), its frame came 20 ms after its start
+
+    def short(i: int) -> None:
+        threading.Timer(0.02, lambda: a.send_classic(0x100 + i, bytes([i]))).start()
+        assert b.recv(5.0).arbitration_id == 0x100 + i  # its frame came 20 ms after its start
+
+    for i in range(lb.SPIN_AFTER - 1):
+        short(i)
+        assert not b._spin
+    threading.Timer(0.5, lambda: a.send_classic(0x1FF, b"\xff")).start()  # a long one: from 0 again
+    assert b.recv(5.0).arbitration_id == 0x1FF
+    for i in range(lb.SPIN_AFTER):
+        assert not b._spin
+        short(i)
     assert b._spin
     sleeper = _NoSleep()
     b._waiter = sleeper
@@ -276,7 +287,7 @@ def test_a_short_wait_makes_the_next_one_spin_before_it_sleeps(bus_factory, monk
     # a wait in vain: spins 0.3 s, then sleeps; its frame came 0.5 s after the start: the next wait sleeps at once
     threading.Timer(0.5, lambda: a.send_classic(0x103, b"\x03")).start()
     assert b.recv(5.0).arbitration_id == 0x103
-    assert not b._spin
+    assert not b._spin and b._short == 0
     # a spin never outlasts the receive's timeout
     b._spin = True
     t0 = time.monotonic()
