@@ -35,13 +35,6 @@ Design: a wire, not a mesh
     The mark is set once, with the readers' lock taken after it (as the quiet mark is cleared, below), so a
     sender either sees it or published before the reader's next look at the ring. Elsewhere, and for a member
     that handed out `fileno()`, the doorbell is as below.
-  * Before it sleeps, a waiting receive whose last SPIN_AFTER waits were all short (each one's frame came within
-    SPIN_NS of the wait's start, by the frame's stamp) watches the ring's sequence for up to SPIN_NS first: a
-    lockstep peer answers within tens of microseconds, and on a VM the sleep and the wake-up of an idle CPU cost
-    more than that (bench/bench_bus.py part 1). A reader whose frames come further apart, or only some of them
-    close together (a logger or monitor of a real-time run: a command, then the feedback some microseconds later,
-    then nothing for most of a millisecond), never spins: a spinning reader at a real-time priority would take
-    its CPU from the control loop. One that spins in vain sleeps as before and starts counting again.
   * A member that only polls (`recv(0)`, three times in a row: a real-time loop that reads at its own
     ticks) is marked quiet in its row and is not rung: the doorbell would wake nobody, and its send
     and its drain were three syscalls per batch on each side. Before it waits again (`recv` with a
@@ -128,7 +121,6 @@ _SLOT = struct.Struct("<QqIH2x72s")  # seq + 1 once written, stamp ns, sender to
 _SLOTS_AT = _MEMBERS_AT + MAX_MEMBERS * _MEMBER.size
 RING_BYTES = _SLOTS_AT + RING_SLOTS * _SLOT.size
 _U64 = struct.Struct("<Q")
-_SLOT_HEAD = struct.Struct("<Qq")  # a slot's first two fields: seq + 1 once written, stamp ns
 _SLOT_SIZE = _SLOT.size
 #: `_SLOT` holding `pack_classic(can_id, data)`: can_id, len, 3 zero bytes, data zero-padded to 8, the rest of the
 #: 72-byte frame field zero (struct writes pad bytes as zeros): one pack for `send_classic`
@@ -142,11 +134,6 @@ _F_FUTEX = 16  # waits on the ring's futex word: a sender wakes that word, not i
 #: the longest one futex sleep (a wait goes on after it): a thread waiting with no timeout on a bus another thread
 #: shuts down, which wakes the word first, still looks at the flag this often if the wake came too early
 FUTEX_CHUNK_S = 0.25
-#: how long a waiting receive first watches the ring's sequence before it sleeps, when its last wait was as short
-#: (adaptive spinning: module docstring); MWOV_LOOPBACK_SPIN_US=0 never spins
-SPIN_NS = int(float(os.environ.get("MWOV_LOOPBACK_SPIN_US", "50")) * 1000)
-#: short waits in a row after which a waiting receive spins first
-SPIN_AFTER = 4
 _FLAGS_AT = 20  # the flags word in a member row (a u32: one aligned store through a memoryview)
 #: zero-timeout receives in a row after which a member stops being rung
 QUIET_AFTER = 3
@@ -396,9 +383,6 @@ class LoopbackBus(BusABC):
         self._futex_addr: Any = None  # the ring's futex word (the write sequence's low half) where futexes work
         self._futex_on = False  # our row says: wake the futex word for us, not the doorbell
         self._waiter = futex.Waiter() if futex.AVAILABLE else None
-        self._spin = False  # our last SPIN_AFTER waits were short: watch the ring before the next one sleeps
-        self._short = 0  # short waits in a row
-        self._spin_from = (0, -1, 0)  # this wait's start (ns), the sequence then and its slot's offset
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self._wfd = self._rfd = -1
         try:
@@ -966,10 +950,6 @@ class LoopbackBus(BusABC):
             if msg is not None or timeout == 0:
                 return msg, True
             end = None if timeout is None else time.monotonic() + timeout
-            if SPIN_NS > 0:
-                msg = self._spin_wait(raw, timeout)
-                if msg is not None:
-                    return msg, True
             if self._waiter is not None and not self._pinned:
                 if not self._futex_on:
                     self._set_futex(True)
@@ -986,45 +966,8 @@ class LoopbackBus(BusABC):
                     raise
                 msg = self._take(True, raw)
                 if msg is not None:
-                    if SPIN_NS > 0:
-                        self._waited()
                     return msg, True
         return None, True
-
-    def _spin_wait(self, raw: bool, timeout: float | None) -> Any:
-        """The start of a wait: when the last one was short, watch the ring's sequence for up to SPIN_NS and take
-        what came; remember whether this wait's first frame came within SPIN_NS of its start (by that frame's stamp,
-        the writer's clock under its lock). None: nothing yet (the caller sleeps). `_spin` is set by `_waited`."""
-        mm, r = self._mm, self._read_seq
-        start = time_ns()
-        at = _SLOTS_AT + (r % RING_SLOTS) * _SLOT_SIZE
-        self._spin_from = (start, r, at)
-        if not self._spin:
-            return None
-        unpack = _U64.unpack_from
-        end = start + (SPIN_NS if timeout is None else min(SPIN_NS, int(timeout * 1e9)))
-        while unpack(mm, _SEQ_AT)[0] == r:
-            if time_ns() >= end:
-                self._spin = False  # (in vain: count again from 0; `_waited` will say this wait was long)
-                self._short = 0
-                return None
-        msg = self._take(True, raw)
-        if msg is None:
-            self._spin_from = (time_ns(), self._read_seq, _SLOTS_AT + (self._read_seq % RING_SLOTS) * _SLOT_SIZE)
-        # (a frame within the spin: a short wait, and spinning goes on)
-        return msg
-
-    def _waited(self) -> None:
-        """A wait that slept got a frame: was the first frame after its start within SPIN_NS of it? SPIN_AFTER such
-        in a row: the next wait spins first."""
-        start, r, at = self._spin_from
-        seq1, stamp = _SLOT_HEAD.unpack_from(self._mm, at)
-        if seq1 == r + 1 and stamp - start <= SPIN_NS:
-            self._short += 1
-            self._spin = self._short >= SPIN_AFTER
-        else:
-            self._short = 0
-            self._spin = False
 
     def _wait_futex(self, end: float | None, raw: bool) -> Any:
         """`_recv_internal`'s wait on the futex word (under the receive lock): the next frame, or None at `end`."""
@@ -1045,8 +988,6 @@ class LoopbackBus(BusABC):
                 waiter.wait(addr, expected, left)
             msg = self._take(True, raw)
             if msg is not None:
-                if SPIN_NS > 0:
-                    self._waited()
                 return msg
         return None
 
