@@ -31,6 +31,10 @@ class Verdict(enum.Enum):
     FAULT = "fault"
 
 
+_OK = WheelHealth.OK
+_CONTROL = (Verdict.CONTROL, "")  # (the common answer, built once)
+
+
 @dataclass(frozen=True)
 class SupervisorConfig:
     """:param stale_periods: periods of ride-through on old data before holding (1..100, and less
@@ -75,12 +79,19 @@ class Supervisor:
         self.last_reason = ""
 
     def assess(self, wheels: Sequence[WheelState], k: int) -> tuple[Verdict, str]:
-        ok = WheelHealth.OK
-        if wheels[0].health != ok or wheels[1].health != ok or wheels[2].health != ok or wheels[3].health != ok:
+        w0, w1, w2, w3 = wheels[0], wheels[1], wheels[2], wheels[3]
+        if w0.health != _OK or w1.health != _OK or w2.health != _OK or w3.health != _OK:
             return Verdict.FAULT, self.describe(wheels)
-        ages = [w.age(k) for w in wheels]
-        worst = max(ages)
+        l0, l1, l2, l3 = w0.last_cycle, w1.last_cycle, w2.last_cycle, w3.last_cycle
+        if len(wheels) == 4 and l0 is not None and l1 is not None and l2 is not None and l3 is not None:
+            # the four wheels' WheelState.age inline (this runs every cycle): the oldest sample is the worst age
+            worst = k - min(l0, l1, l2, l3)
+            if worst <= self.expected and not self.holding:
+                return _CONTROL
+        else:
+            worst = max(w.age(k) for w in wheels)
         if worst > self.limit:
+            ages = [w.age(k) for w in wheels]
             stale = ",".join(str(w.wheel) for w, a in zip(wheels, ages) if a > self.limit)
             why = f"stale feedback from wheel(s) {stale}"
             if not self.holding:
