@@ -62,6 +62,7 @@ class Recorder:
         # a sink that takes the cycle record as the row's packed float64s (log/process_logger.py): the row is packed
         # once, into the block, and the log ring's slot copies those bytes (native order is the log's little-endian)
         self._cycle_packed = getattr(self.sink, "cycle_packed", None) if sys.byteorder == "little" else None
+        self._wheel_command = self.sink.wheel_command  # (bound once: every cycle, inside the cycle's compute time)
         self.acc = RunAccumulator(bool(stack.inner.has_nn if has_nn is None else has_nn))
         self.block = max(int(block), 1)
         self._cur = np.zeros((self.block, NF))
@@ -96,7 +97,7 @@ class Recorder:
         self.sink.truth(time.time_ns(), t_s, x_m, y_m, phi_rad)
 
     def command(self, u: Sequence[float], counter: int) -> None:
-        self.sink.wheel_command(time.time_ns(), u, counter)
+        self._wheel_command(time.time_ns(), u, counter)
 
     def cycle_row(self, k: int, wheels: Sequence[WheelState], u: Sequence[float], lateness_s: float,
                   compute_s: float, overrun: bool, hold: bool) -> None:
