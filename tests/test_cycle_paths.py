@@ -225,3 +225,43 @@ def test_ring_rows_writer_writes_the_slots_writer_writes_and_drops_alike(batches
     finally:
         a.close()
         b.close()
+
+
+# -- the recorder's wheel feedback record ------------------------------------------------------------------------
+def test_recorder_feedback_record_by_values_is_the_general_one() -> None:
+    """Recorder.cycle_row hands the sink the four wheels' values one by one (ProcessRunLogger.wheel_feedback_values):
+    the ring's WheelFeedback records equal those of `wheel_feedback` of tuples, over wheels with no sample yet (age
+    -1), counters and status codes past a byte, and ages beyond an int32 (the general path)."""
+    import dataclasses
+
+    from mwov_hil.log.process_logger import F_FB, T_FB
+    from mwov_hil.runtime.recorder import Recorder
+    from mwov_hil.scenarios import load_scenario
+    from mwov_hil.scenarios.build import build_stack
+
+    sc = dataclasses.replace(load_scenario("case2"), duration_s=0.3)
+    records = []
+    for by_values in (True, False):
+        ring = Ring.create(slot_size=512, slots=2048)
+        try:
+            log = ProcessRunLogger(None, ring, None)  # type: ignore[arg-type]  # (the put side only)
+            if not by_values:
+                log.wheel_feedback_values = None  # type: ignore[assignment,method-assign]
+            stack = build_stack(sc, "nnasmc-robust")
+            rec = Recorder(stack, sc.steps, log)
+            assert (rec._feedback_values is not None) == by_values
+            rec.recording = True
+            wheels = [WheelState(wheel=i + 1) for i in range(4)]
+            for k in range(300):
+                for i, w in enumerate(wheels):
+                    w.angle_rad, w.velocity_rad_s = 1e-4 * k * (i + 1), -0.1 * i
+                    w.last_cycle = None if (k + i) % 17 == 0 else (k - (1 << 40) if k == 33 else k - i)
+                    w.counter, w.code = k * (i + 3), (k << (4 * i)) | 0x80
+                u = stack.step(k * sc.dt, [w.angle_rad for w in wheels], [w.velocity_rad_s for w in wheels])
+                rec.cycle_row(k, wheels, u, 1e-5, 1e-4, False, k == 5)
+                rec.step()
+            records.append([F_FB.unpack_from(ring.mm, off)[1:] for t, off in ring.take(10_000) if t == T_FB])
+        finally:
+            ring.close()
+    assert len(records[0]) == 300 and records[0] == records[1]
+    assert any(r[16] == -1 for r in records[0]) and any(r[16] == (1 << 31) - 1 for r in records[0])

@@ -140,6 +140,22 @@ class ProcessRunLogger:
         self.ring.put(T_FB, F_FB, t_ns, *angles_rad, *velocities_rad_s, *(c & 0xFF for c in counters),
                       *(s & 0xFF for s in status), *(max(-(1 << 31), min(a, (1 << 31) - 1)) for a in age_cycles))
 
+    def wheel_feedback_values(self, t_ns: int, a0: float, a1: float, a2: float, a3: float, v0: float, v1: float,
+                              v2: float, v3: float, c0: int, c1: int, c2: int, c3: int, s0: int, s1: int, s2: int,
+                              s3: int, g0: int, g1: int, g2: int, g3: int) -> None:
+        """`wheel_feedback(t_ns, (a0..a3), (v0..v3), (c0..c3), (s0..s3), (g0..g3))` with the values one by one (the
+        recorder's cycle row, every cycle: no tuples built and taken apart): the same record."""
+        lo, hi = _I32_MIN, _I32_MAX
+        try:
+            if lo <= g0 <= hi and lo <= g1 <= hi and lo <= g2 <= hi and lo <= g3 <= hi:
+                self._put_fb(t_ns, a0, a1, a2, a3, v0, v1, v2, v3, c0 & 0xFF, c1 & 0xFF, c2 & 0xFF, c3 & 0xFF,
+                             s0 & 0xFF, s1 & 0xFF, s2 & 0xFF, s3 & 0xFF, g0, g1, g2, g3)
+                return
+        except (TypeError, ValueError):
+            pass
+        self.wheel_feedback(t_ns, (a0, a1, a2, a3), (v0, v1, v2, v3), (c0, c1, c2, c3), (s0, s1, s2, s3),
+                            (g0, g1, g2, g3))
+
     def truth(self, t_ns: int, t_s: float, x: float, y: float, phi: float) -> None:
         self.ring.put(T_TRUTH, F_TRUTH, t_ns, t_s, x, y, phi)
 

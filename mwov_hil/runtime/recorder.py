@@ -63,6 +63,7 @@ class Recorder:
         # once, into the block, and the log ring's slot copies those bytes (native order is the log's little-endian)
         self._cycle_packed = getattr(self.sink, "cycle_packed", None) if sys.byteorder == "little" else None
         self._wheel_command = self.sink.wheel_command  # (bound once: every cycle, inside the cycle's compute time)
+        self._feedback_values = getattr(self.sink, "wheel_feedback_values", None)
         self.acc = RunAccumulator(bool(stack.inner.has_nn if has_nn is None else has_nn))
         self.block = max(int(block), 1)
         self._cur = np.zeros((self.block, NF))
@@ -130,6 +131,15 @@ class Recorder:
             self._cycle_packed(t_ns, packed)
         else:
             sink.cycle(t_ns, row)
+        fb = self._feedback_values
+        if fb is not None:  # (the sink takes the values one by one: the same record, no tuples)
+            l1, l2, l3, l4 = w1.last_cycle, w2.last_cycle, w3.last_cycle, w4.last_cycle
+            fb(t_ns, row[8], row[9], row[10], row[11], row[12], row[13], row[14], row[15],
+               w1.counter & 0xFF, w2.counter & 0xFF, w3.counter & 0xFF, w4.counter & 0xFF,
+               w1.code & 0xFF, w2.code & 0xFF, w3.code & 0xFF, w4.code & 0xFF,
+               -1 if l1 is None else k - l1, -1 if l2 is None else k - l2, -1 if l3 is None else k - l3,
+               -1 if l4 is None else k - l4)  # (WheelState.age inline: k - last_cycle)
+            return
         # (the four wheels written out, the angles and speeds taken from the row: this runs every cycle)
         sink.wheel_feedback(t_ns, row[8:12], row[12:16],
                             (w1.counter & 0xFF, w2.counter & 0xFF, w3.counter & 0xFF, w4.counter & 0xFF),
