@@ -29,6 +29,7 @@ from __future__ import annotations
 import mmap
 import os
 import struct
+import sys
 from typing import Any, Callable
 
 from mwov_hil.fs import attach_shared_memory, shared_memory
@@ -39,6 +40,9 @@ W, R, D = 3, 4, 5  # word indexes in the header
 _TYPE = struct.Struct("<H")
 _STAMP = struct.Struct("<q")
 MORE = 0x8000  # type bit: this byte record continues in the next slot
+#: the slot's type and its 6 pad bytes are one aligned word, the type its low bytes on a little-endian host: the
+#: per-type writers store the word (one store, the pad bytes zero as they always are) instead of the 2-byte slice
+_LITTLE = sys.byteorder == "little"
 
 
 class Ring:
@@ -102,6 +106,7 @@ class Ring:
         bound once: the loop puts ~10 records a cycle, and the lookups were a third of each put.
         The same slot, the same order of stores (payload, type, commit, write_seq), the same drops."""
         q, mm, n, slot, pack, tbytes = self.q, self.mm, self.n, self.slot, fmt.pack_into, _TYPE.pack(rtype)
+        le = _LITTLE
         if fmt.size > slot - 16:
             raise ValueError(f"a {fmt.size}-byte record does not fit a {slot}-byte slot")
 
@@ -117,7 +122,10 @@ class Ring:
                 self.bad += 1
                 q[D] = q[D] + 1
                 return False
-            mm[off + 8:off + 10] = tbytes
+            if le:
+                q[(off >> 3) + 1] = rtype
+            else:
+                mm[off + 8:off + 10] = tbytes
             q[off >> 3] = seq + 1
             self._w = seq + 1
             q[W] = seq + 1
@@ -132,6 +140,7 @@ class Ring:
         a little later, never a slot half written). Returns how many rows were not written (full ring or not
         packable, counted as writer's put counts them)."""
         q, mm, n, slot, pack, tbytes = self.q, self.mm, self.n, self.slot, fmt.pack_into, _TYPE.pack(rtype)
+        le = _LITTLE
         if fmt.size > slot - 16:
             raise ValueError(f"a {fmt.size}-byte record does not fit a {slot}-byte slot")
         errors = (struct.error, TypeError, ValueError)
@@ -153,7 +162,10 @@ class Ring:
                         q[D] = q[D] + 1
                         lost += 1
                         continue
-                    mm[off + 8:off + 10] = tbytes
+                    if le:
+                        q[(off >> 3) + 1] = rtype
+                    else:
+                        mm[off + 8:off + 10] = tbytes
                     q[off >> 3] = seq + 1
                     seq += 1
             finally:
@@ -172,6 +184,7 @@ class Ring:
         if not fmt.format.startswith("<q"):
             raise ValueError(f"a stamped record starts with '<q', not {fmt.format!r}")
         q, mm, n, slot, tbytes = self.q, self.mm, self.n, self.slot, _TYPE.pack(rtype)
+        le = _LITTLE
         size = fmt.size - 8
         if fmt.size > slot - 16:
             raise ValueError(f"a {fmt.size}-byte record does not fit a {slot}-byte slot")
@@ -192,7 +205,10 @@ class Ring:
                 self.bad += 1
                 q[D] = q[D] + 1
                 return False
-            mm[off + 8:off + 10] = tbytes
+            if le:
+                q[(off >> 3) + 1] = rtype
+            else:
+                mm[off + 8:off + 10] = tbytes
             q[off >> 3] = seq + 1
             self._w = seq + 1
             q[W] = seq + 1
