@@ -4,11 +4,11 @@ other processes or a cold cache.
 One cycle as `mwov-hil run` has it over the loopback bus with the native drive: another member of the channel
 (the emulator's part, played here) puts the cycle's four WheelFeedback frames on the bus (plus the ground-truth
 pose every 10th cycle and the four heartbeats every 100th); then, timed: `drive.poll` (receive, log records,
-decode, plausibility), `drive.read`, `stack.step` (the case-2 stack, compiled where numba is), `drive.write` +
-`Recorder.command` (encode, send, log), `Recorder.cycle_row` + `Recorder.step` (the row, its log records,
-the summary). The records go into a real log ring (drained by this process, no writer process); the
-doorbell goes to the other member as in a run. Thread CPU time per stage (time.thread_time_ns), so a
-preemption by another process is not counted; the figures are medians over the cycles after a warm-up.
+decode, plausibility), `drive.read`, the supervisor's `assess`, `stack.step` (the case-2 stack, compiled where
+numba is), `drive.write` + `Recorder.command` (encode, send, log), `Recorder.cycle_row` + `Recorder.step` (the
+row, its log records, the summary). The records go into a real log ring (drained by this process, no writer
+process); the doorbell goes to the other member as in a run. Thread CPU time per stage (time.thread_time_ns), so
+a preemption by another process is not counted; the figures are medians over the cycles after a warm-up.
 
     python bench/bench_cycle_hot.py [--cycles 20000] [--controller nnasmc-ripple]
            [--baseline-python OTHER/.venv/bin/python [--rounds 4]]   (O N N O ..., one table; new/old of the medians)
@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-STAGES = ("poll", "read", "step", "write", "record")
+STAGES = ("poll", "read", "assess", "step", "write", "record")
 
 
 def _cycle_frames(k: int, st: list[Any]) -> list[tuple[int, bytes]]:
@@ -64,6 +64,7 @@ def run(cycles: int, controller: str) -> dict[str, float]:
     from mwov_hil.log.ring import Ring
     from mwov_hil.protocol import DriverFault, DriverState, DriverStatus
     from mwov_hil.runtime.recorder import Recorder
+    from mwov_hil.runtime.supervisor import Supervisor, SupervisorConfig
     from mwov_hil.scenarios import load_scenario
     from mwov_hil.scenarios.build import build_stack
 
@@ -86,6 +87,7 @@ def run(cycles: int, controller: str) -> dict[str, float]:
     io = FrameIO(ctl, on_frame=log.can, taps={0x300: TruthTap(rec.on_truth).tap})
     cfg = DriveConfig("native", WheelMap(ids=(1, 2, 3, 4)), {"check_protocol": True, "liveness_s": 0.5})
     d = NativeDrive(io, cfg, sc.dt)
+    sup = Supervisor(SupervisorConfig(), sc.dt, d.sample_interval_cycles, describe=d.health_text)
     emu.recv(0.001)  # a member that waits for frames: the controller's send rings its doorbell
     st = [DriverStatus(n, DriverState.ENABLED, DriverFault(0), 30, 24.0, 0x2910, 0, 0) for n in (1, 2, 3, 4)]
     thread = time.thread_time_ns
@@ -103,6 +105,8 @@ def run(cycles: int, controller: str) -> dict[str, float]:
             t1 = thread()
             wheels = d.read(k)
             t2 = thread()
+            sup.assess(wheels, k)
+            t2a = thread()
             u = stack.step(k * dt, [w.angle_rad for w in wheels], [w.velocity_rad_s for w in wheels])
             t3 = thread()
             d.consume()
@@ -112,7 +116,7 @@ def run(cycles: int, controller: str) -> dict[str, float]:
             rec.cycle_row(k, wheels, u, 1e-6, 5e-5, False, False)
             rec.step()
             t5 = thread()
-            acc["poll"][k], acc["read"][k], acc["step"][k] = t1 - t0, t2 - t1, t3 - t2
+            acc["poll"][k], acc["read"][k], acc["assess"][k], acc["step"][k] = t1 - t0, t2 - t1, t2a - t2, t3 - t2a
             acc["write"][k], acc["record"][k] = t4 - t3, t5 - t4
         assert d.decoder.counters.accepted >= 4 * cycles, d.decoder.counters
     finally:

@@ -318,8 +318,14 @@ class ControllerNode:
                     u = zero
                 else:
                     nonfinite = stack.faults
-                    u = stack.step((k - self.paused_cycles) * dt, [w.angle_rad for w in wheels],
-                                   [w.velocity_rad_s for w in wheels])
+                    if len(wheels) == 4:  # (the four wheels written out: this runs every cycle, inside its compute)
+                        w0, w1, w2, w3 = wheels
+                        u = stack.step((k - self.paused_cycles) * dt,
+                                       [w0.angle_rad, w1.angle_rad, w2.angle_rad, w3.angle_rad],
+                                       [w0.velocity_rad_s, w1.velocity_rad_s, w2.velocity_rad_s, w3.velocity_rad_s])
+                    else:
+                        u = stack.step((k - self.paused_cycles) * dt, [w.angle_rad for w in wheels],
+                                       [w.velocity_rad_s for w in wheels])
                     if stack.faults != nonfinite:
                         # The guard zeroed a NaN/inf command. On a robot that is a broken controller, not a
                         # disturbance to ride through: stop, and say so (it used to be zeroed in silence).
