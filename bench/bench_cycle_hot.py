@@ -13,6 +13,8 @@ a preemption by another process is not counted; the figures are medians over the
     python bench/bench_cycle_hot.py [--cycles 20000] [--controller nnasmc-ripple]
            [--baseline-python OTHER/.venv/bin/python [--rounds 4]]   (O N N O ..., one table; new/old of the medians)
            [--ab]   (this checkout's receive, command and cycle record against the way before, in one process)
+           [--ab-compute]   (the cycle's supervisor, read and log records against the way before, the stages
+                             poll, compute, record)
 """
 
 from __future__ import annotations
@@ -232,6 +234,160 @@ def ab(cycles: int) -> None:
         print(f"  {what[name]:32s}{mo:9.2f}{mn:9.2f}{mn / mo:12.2f}")
 
 
+def _before_compute() -> dict[str, Any]:
+    """The cycle's supervisor, read and command record as they were before they were written out (copies of that
+    code, for `--ab-compute`'s before side): `Supervisor.assess` by WheelState.age, `NativeDrive.read`'s loop,
+    `Recorder.command` through the sink's attribute."""
+    from mwov_hil.drives.base import WheelHealth
+    from mwov_hil.runtime.supervisor import Verdict
+
+    def assess(self: Any, wheels: Any, k: int) -> tuple[Any, str]:
+        ok = WheelHealth.OK
+        if wheels[0].health != ok or wheels[1].health != ok or wheels[2].health != ok or wheels[3].health != ok:
+            return Verdict.FAULT, self.describe(wheels)
+        ages = [w.age(k) for w in wheels]
+        worst = max(ages)
+        if worst > self.limit:
+            raise RuntimeError("the bench's feedback went stale")
+        if worst > self.expected:
+            self.ride_through_cycles += 1
+            return Verdict.RIDE_THROUGH, ""
+        return Verdict.CONTROL, ""
+
+    def read(self: Any, cycle: int) -> Any:
+        now = self.clock()
+        live = self.cfg.opt("liveness_s")
+        for i, w in enumerate(self.wheels):
+            if (self.status[i] is not None and now - self.heartbeat_at[i] > live and w.health != WheelHealth.LOST
+                    and self.heartbeat_missing(i, self.heartbeat_at[i], now, cycle, live, self.heartbeat_cycle[i])):
+                w.health, w.detail = WheelHealth.LOST, f"no heartbeat for {now - self.heartbeat_at[i]:.2f} s"
+        return self.wheels
+
+    def command(self: Any, u: Any, counter: int) -> None:
+        self.sink.wheel_command(time.time_ns(), u, counter)
+
+    return {"assess": assess, "read": read, "command": command}
+
+
+def ab_compute(cycles: int, controller: str) -> None:
+    """The cycle's written-out paths (the supervisor's assess, the native drive's read, the command's and the wheel
+    feedback's log records, the ring's type word) against the way each was before, in one process, interleaved
+    cycle by cycle (alternating which side goes first). Each side has its own loopback channel with an emulator
+    member, log ring, drive, stack and recorder; the stages are poll (receive, log, decode), compute (read, assess,
+    step, write, command: what the run's compute time covers) and record (the cycle row, its log records, the
+    summary). Checked: the same frames accepted, wheel states, commands and as many log records on both sides."""
+    import statistics
+    import types
+
+    from mwov_hil.bus.loopback import LoopbackBus
+    from mwov_hil.drives.config import DriveConfig, WheelMap
+    from mwov_hil.drives.io import FrameIO
+    from mwov_hil.drives.native import NativeDrive
+    from mwov_hil.drives.truth import TruthTap
+    from mwov_hil.log import ring as ring_mod
+    from mwov_hil.log.process_logger import ProcessRunLogger
+    from mwov_hil.log.ring import Ring
+    from mwov_hil.protocol import DriverFault, DriverState, DriverStatus
+    from mwov_hil.runtime.recorder import Recorder
+    from mwov_hil.runtime.supervisor import Supervisor, SupervisorConfig
+    from mwov_hil.scenarios import load_scenario
+    from mwov_hil.scenarios.build import build_stack
+
+    old = _before_compute()
+    base = tempfile.mkdtemp(prefix="cyc-abc-")
+    sc = dataclasses.replace(load_scenario("case2"), duration_s=cycles / 1000.0 + 1)
+    cfg = DriveConfig("native", WheelMap(ids=(1, 2, 3, 4)), {"check_protocol": True, "liveness_s": 0.5})
+    emus = [LoopbackBus(f"abc{os.getpid()}-{j}", base_dir=base) for j in (0, 1)]
+    sides: list[dict[str, Any]] = []
+    little = ring_mod._LITTLE
+    for j, before in enumerate((True, False)):
+        bus = LoopbackBus(f"abc{os.getpid()}-{j}", backlog=256, base_dir=base)
+        ring_mod._LITTLE = little and not before  # (before: the type stored as a 2-byte slice)
+        ring = Ring.create()
+        log = ProcessRunLogger(None, ring, None)  # type: ignore[arg-type]  # (the put side only)
+        ring_mod._LITTLE = little
+        if before:
+            log.wheel_feedback_values = None  # type: ignore[assignment,method-assign]
+        stack = build_stack(sc, controller)
+        try:
+            from mwov_hil.control import compiled
+
+            if compiled.available(stack.inner.name):
+                compiled.compile_stack(stack)
+        except ImportError:
+            pass
+        rec = Recorder(stack, sc.steps, log)
+        rec.recording = True
+        io_ = FrameIO(bus, on_frame=log.can, taps={0x300: TruthTap(rec.on_truth).tap})
+        d = NativeDrive(io_, cfg, sc.dt)
+        sup = Supervisor(SupervisorConfig(), sc.dt, d.sample_interval_cycles, describe=d.health_text)
+        if before:
+            d.read = types.MethodType(old["read"], d)  # type: ignore[method-assign]
+            sup.assess = types.MethodType(old["assess"], sup)  # type: ignore[method-assign]
+            rec.command = types.MethodType(old["command"], rec)  # type: ignore[method-assign]
+        for _ in range(3):
+            bus.recv(0.0)
+        sides.append({"bus": bus, "ring": ring, "log": log, "stack": stack, "rec": rec, "drive": d, "sup": sup,
+                      "u": []})
+    for emu in emus:
+        emu.recv(0.001)  # (the command's doorbell rings it)
+    st = [DriverStatus(n, DriverState.ENABLED, DriverFault(0), 30, 24.0, 0x2910, 0, 0) for n in (1, 2, 3, 4)]
+    thread = time.thread_time_ns
+    t: dict[str, list[list[int]]] = {s: [[], []] for s in ("poll", "compute", "record")}
+    dt = sc.dt
+    try:
+        for k in range(cycles):
+            frames = _cycle_frames(k, st)
+            for emu in emus:
+                emu.send_classic_batch(frames)
+                emu._drain_doorbells()
+            for j in ((0, 1) if k % 2 == 0 else (1, 0)):
+                sd = sides[j]
+                ring, d, stack, sup, rec = sd["ring"], sd["drive"], sd["stack"], sd["sup"], sd["rec"]
+                if ring.backlog > 2000:
+                    ring.take()
+                    ring.release()
+                t0 = thread()
+                d.poll(0.0, k)
+                t1 = thread()
+                wheels = d.read(k)
+                sup.assess(wheels, k)
+                u = stack.step(k * dt, [w.angle_rad for w in wheels], [w.velocity_rad_s for w in wheels])
+                d.consume()
+                d.write(u)
+                rec.command(u, d.last_cmd_counter)
+                t2 = thread()
+                rec.cycle_row(k, wheels, u, 1e-6, 5e-5, False, False)
+                rec.step()
+                t3 = thread()
+                sd["u"].append(tuple(u))
+                for name, v in (("poll", t1 - t0), ("compute", t2 - t1), ("record", t3 - t2)):
+                    t[name][j].append(v)
+        a, b = sides[0]["drive"], sides[1]["drive"]
+        ca, cb = a.decoder.counters, b.decoder.counters
+        assert ca == cb and ca.accepted >= 4 * cycles, (ca, cb)
+        assert [(w.angle_rad, w.velocity_rad_s, w.counter, w.samples, w.health) for w in a.wheels] == [
+            (w.angle_rad, w.velocity_rad_s, w.counter, w.samples, w.health) for w in b.wheels]
+        assert sides[0]["u"] == sides[1]["u"] and a.io.counters() == b.io.counters()
+        assert sides[0]["ring"].q[3] == sides[1]["ring"].q[3]  # as many log records
+    finally:
+        for sd in sides:
+            sd["bus"].shutdown()
+            sd["ring"].close()
+        for emu in emus:
+            emu.shutdown()
+        shutil.rmtree(base, ignore_errors=True)
+    warm = cycles // 10
+    print(f"{controller}: this checkout against the way before, interleaved in one process, {cycles} cycles, median "
+          f"thread CPU, us (load {os.getloadavg()[0]:.2f})")
+    print(f"{'':48s}{'before':>9s}{'now':>9s}{'now/before':>12s}")
+    what = {"poll": "poll (receive, log, decode)", "compute": "compute (read, assess, step, write, command)",
+            "record": "record (cycle row, its log records, summary)"}
+    for name, (before_t, now_t) in t.items():
+        mo, mn = statistics.median(before_t[warm:]) / 1e3, statistics.median(now_t[warm:]) / 1e3
+        print(f"  {what[name]:46s}{mo:9.2f}{mn:9.2f}{mn / mo:12.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cycles", type=int, default=20_000)
@@ -241,8 +397,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=4)
     ap.add_argument("--ab", action="store_true",
                     help="this checkout's receive, command and cycle record against the way before, in one process")
+    ap.add_argument("--ab-compute", action="store_true",
+                    help="the cycle's supervisor, read and log records against the way before, in one process")
     ap.add_argument("--json-out", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.ab_compute:
+        ab_compute(a.cycles, a.controller)
+        return
     if a.ab:
         ab(a.cycles)
         return

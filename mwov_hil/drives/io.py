@@ -181,42 +181,6 @@ class FrameIO:
             self.log_errors += 1
         return True
 
-    def classic_sender(self, can_id: int) -> Callable[[bytes], bool]:
-        """`send(can_id, data)` for one 11-bit ID, every frame (the native drive's torque command): the same frame,
-        counts and log record, with what does not change bound once. Where the run log can write this ID's sent
-        frames itself (log/process_logger.py ProcessRunLogger.can_tx_writer) the record goes straight to it; an
-        `on_frame` replaced since (drives/streams.py wraps it) is called instead, as `send` calls it."""
-        if not 0 <= can_id <= 0x7FF or self._classic1 is None:
-            return lambda data: self.send(can_id, data)
-        one, bits, flags, name, clock = self._classic1, _BITS, self._tx_fd_flags, self.bus_name, time.time_ns
-        log_for = self.on_frame
-        owner = getattr(log_for, "__self__", None)
-        make = getattr(owner, "can_tx_writer", None)
-        put = make(can_id, flags, name) if make is not None and getattr(owner, "can", None) == log_for else None
-        errors = (can.CanError, OSError)
-
-        def send(data: bytes) -> bool:
-            try:
-                one(can_id, data)
-            except errors as e:
-                self.send_errors += 1
-                if self.send_errors in (1, 10, 100, 1000):
-                    self.on_event("error", f"CAN send failed ({self.send_errors} so far): {_first_line(e)}")
-                return False
-            self.frames_tx += 1
-            b = bits.get((len(data), False, self.fd, self.brs))
-            self.bits += b if b is not None else nominal_bits(len(data), False, self.fd, self.brs)
-            try:
-                if put is not None and self.on_frame is log_for:
-                    put(clock(), data)
-                else:
-                    self.on_frame(clock(), can_id, data, True, None, flags, len(data), name)
-            except Exception:
-                self.log_errors += 1
-            return True
-
-        return send
-
     def request(self, can_id: int, dlc: int, extended: bool = False) -> bool:
         """Send a remote frame (RTR) for `can_id` with data length code `dlc`; never raises."""
         if self.remote_frames:

@@ -83,11 +83,6 @@ class NativeDrive(DriveSystem):
         m = self.wheel_map
         self._wheel_of_node = {n: i for i, n in enumerate(m.ids)}
         self._slot = [m.ids[i] - 1 for i in range(4)]  # wheel i's torque goes in slot node-1 of the frame
-        inv = {self._slot[i]: i for i in range(4)}
-        #: per slot of the torque frame: (the wheel whose torque it carries, that wheel's sign)
-        self._cmd_from = tuple((inv[j], m.sign[inv[j]]) for j in range(4))
-        self._cmd_io: Any = None
-        self._send_cmd: Any = None
         self.decoder = FrameDecoder(set(WHEEL_FEEDBACK_IDS) | set(DRIVER_STATUS_IDS))
         self.rejected_at_startup = 0  # see _settle
         self.unwrap = [AngleUnwrapper() for _ in range(4)]
@@ -145,15 +140,15 @@ class NativeDrive(DriveSystem):
         self.io.send(HOST_COMMAND_ID, encode_host_command(HostCommand(command, ALL_NODES, self.host_counter.next())))
 
     def write(self, torques_nm: Sequence[float]) -> None:
-        io = self.io
-        assert io is not None
-        if io is not self._cmd_io:  # (the command's sender, bound once per FrameIO: FrameIO.classic_sender)
-            self._cmd_io, self._send_cmd = io, io.classic_sender(WHEEL_TORQUE_CMD_ID)
-        # frame slot j carries wheel w_j's torque times its sign (the wheel map's ids in any order)
-        (w0, s0), (w1, s1), (w2, s2), (w3, s3) = self._cmd_from
+        assert self.io is not None
+        t = [0.0] * 4
+        sign, slot = self.wheel_map.sign, self._slot
+        t[slot[0]] = sign[0] * torques_nm[0]
+        t[slot[1]] = sign[1] * torques_nm[1]
+        t[slot[2]] = sign[2] * torques_nm[2]
+        t[slot[3]] = sign[3] * torques_nm[3]
         c = self.cmd_counter.next()
-        self._send_cmd(self._encode_torque(s0 * torques_nm[w0], s1 * torques_nm[w1], s2 * torques_nm[w2],
-                                           s3 * torques_nm[w3], c))
+        self.io.send(WHEEL_TORQUE_CMD_ID, self._encode_torque(t[0], t[1], t[2], t[3], c))
         self.last_cmd_counter = c
 
     def poll(self, timeout_s: float, cycle: int) -> int:

@@ -63,7 +63,6 @@ class ProcessRunLogger:
         self._put_can, self._put_cycle = w(T_CAN, F_CAN), w(T_CYCLE, F_CYCLE)
         self._put_cmd, self._put_fb = w(T_CMD, F_CMD), w(T_FB, F_FB)
         self._put_cycle_packed = ring.stamped_copier(T_CYCLE, F_CYCLE)
-        self._put_can_rows = ring.rows_writer(T_CAN, F_CAN)
 
     # -- the hot path: one pack_into each ---------------------------------------------------------
     def can(self, t_ns: int, can_id: int, data: bytes, tx: bool, bus_t_ns: int | None = None, flags: int = -1,
@@ -74,18 +73,6 @@ class ProcessRunLogger:
         self._put_can(t_ns, can_id, tx, len(data), -1 if bus_t_ns is None else bus_t_ns, data,
                       flags, dlc, len(name), name)
 
-    def can_tx_writer(self, can_id: int, flags: int, bus: str) -> Any:
-        """put(t_ns, data): `can(t_ns, can_id, data, True, None, flags, len(data), bus)` for one sent ID (the command,
-        every cycle: drives/io.py FrameIO.classic_sender), the same record with the fixed fields bound once."""
-        name = bus.encode()
-        put, ln = self._put_can, len(name)
-
-        def tx(t_ns: int, data: bytes) -> None:
-            n = len(data)
-            put(t_ns, can_id, True, n, -1, data, flags, n, ln, name)
-
-        return tx
-
     def can_rx_frames(self, frames: list[tuple[int, int, bytes]], bus: str) -> int:
         """`can(time.time_ns(), can_id, data, False, stamp, 0, len(data), bus)` for each received plain classic
         frame (stamp ns, CAN ID, data) of the loopback bus (drives/io.py FrameIO.recv_frames hands a cycle's
@@ -94,16 +81,7 @@ class ProcessRunLogger:
         name = self._names.get(bus)
         if name is None:
             name = self._names[bus] = bus.encode()
-        clock, ln = time.time_ns, len(name)
-        try:  # (the records built, then put in one call: Ring.rows_writer, the same slots as `can`'s one by one)
-            rows = [(clock(), cid, False, len(data), int(ts / 1e9 * 1e9) if ts else -1, data, 0, len(data), ln, name)
-                    for ts, cid, data in frames]
-        except Exception:
-            rows = None
-        if rows is not None:
-            self._put_can_rows(rows)
-            return 0
-        put, bad = self._put_can, 0
+        put, clock, ln, bad = self._put_can, time.time_ns, len(name), 0
         for ts, cid, data in frames:
             try:
                 n = len(data)

@@ -133,49 +133,6 @@ class Ring:
 
         return put
 
-    def rows_writer(self, rtype: int, fmt: struct.Struct) -> Callable[[Any], int]:
-        """put_rows(rows): `writer(rtype, fmt)`'s put(*values) for each row in order, in one call (a receive's CAN
-        records, every cycle). The same slots, the same stores per slot (payload, type, commit), the same drops;
-        write_seq is stored once, after the last commit (a consumer takes a slot only below it: it sees the rows
-        a little later, never a slot half written). Returns how many rows were not written (full ring or not
-        packable, counted as writer's put counts them)."""
-        q, mm, n, slot, pack, tbytes = self.q, self.mm, self.n, self.slot, fmt.pack_into, _TYPE.pack(rtype)
-        le = _LITTLE
-        if fmt.size > slot - 16:
-            raise ValueError(f"a {fmt.size}-byte record does not fit a {slot}-byte slot")
-        errors = (struct.error, TypeError, ValueError)
-
-        def put_rows(rows: Any) -> int:
-            seq = self._w
-            lost = 0
-            try:
-                for values in rows:
-                    if seq - q[R] >= n:
-                        q[D] = q[D] + 1
-                        lost += 1
-                        continue
-                    off = 64 + (seq % n) * slot
-                    try:
-                        pack(mm, off + 16, *values)
-                    except errors:
-                        self.bad += 1
-                        q[D] = q[D] + 1
-                        lost += 1
-                        continue
-                    if le:
-                        q[(off >> 3) + 1] = rtype
-                    else:
-                        mm[off + 8:off + 10] = tbytes
-                    q[off >> 3] = seq + 1
-                    seq += 1
-            finally:
-                if seq != self._w:
-                    self._w = seq
-                    q[W] = seq
-            return lost
-
-        return put_rows
-
     def stamped_copier(self, rtype: int, fmt: struct.Struct) -> Callable[[int, Any], bool]:
         """`writer(rtype, fmt)` for a format '<q' + fields whose fields arrive packed already: put(t_ns, payload),
         payload being the fields' fmt.size - 8 little-endian bytes (the recorder's cycle row, packed once into its
