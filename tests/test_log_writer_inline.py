@@ -138,10 +138,17 @@ def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_
     ring, ref_ring = _copy(lockstep_ring), _copy(lockstep_ring)
     kw = dict(mode=mode, config={"bitrate": 1_000_000}, attachments={}, has_nn=True, start_ns=START_NS)
     built = []
+    made: dict[str, list] = {"cycle_records": [], "command_records": [], "feedback_payloads": []}
 
-    def spy(new):  # (which path writes the frames)
+    def spy(new):  # (which path writes the frames, the cycles, the commands and the feedback)
         can_records = new.run_file.can_records
         new.run_file.can_records = lambda *a: built.append(can_records(*a)) or built[-1]
+        for name, got in made.items():
+            def wrapped(*a, _f=getattr(new.run_file, name), _got=got):
+                _got.append(_f(*a))
+                return _got[-1]
+
+            setattr(new.run_file, name, wrapped)
 
     s_new, s_old = _both_ways(tmp_path, ring, ref_ring, kw, on_new=spy)  # in small drains, a chunk after each
     assert s_new.error is None and s_old.error is None and s_new.dropped == s_old.dropped == 0
@@ -152,6 +159,62 @@ def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_
     assert a[:-1] == b[:-1]  # (in the file's order: the chunks close at other points, the order is the same)
     assert s_new.bus_load == s_old.bus_load and s_new.bus_load["buses"]
     assert built and all((b is None) == (mode == "hil-lockstep") for b in built)  # (which path wrote the frames)
+    # the cycles, commands and feedback of a drain built together on the wall clock; one by one in lockstep
+    assert all(made[k] for k in made) if mode == "hil" else not any(made[k] for k in made)
+    assert all(x is not None for k in made for x in made[k])
+
+
+def test_the_drains_cycles_commands_and_feedback_built_together_are_the_messages_written_one_by_one(tmp_path):
+    """Values a real run rarely has (NaN, infinities, -0.0, counters at 255, negative ages, a drain whose t_s is
+    not finite, which then goes one by one): the messages of the drain that builds them together (RunFile's
+    cycle_records, command_records, feedback_payloads) are those of the drain that writes them one by one."""
+    import struct
+
+    from mwov_hil.log.run_file import RunFile
+    from mwov_hil.log.synthetic import cycle_values
+    from mwov_hil.records import CYCLE_INDEX
+
+    def fill() -> Ring:
+        ring = Ring.create(slot_size=SLOT_SIZE, slots=1 << 14)
+        put = ProcessRunLogger(None, ring, Path("unused"))  # type: ignore[arg-type]  # (the put side only)
+        pack = struct.Struct("<4h").pack
+        for k in range(1500):
+            now = START_NS + k * 1_000_000 + (k * 7919) % 1000
+            v = list(cycle_values(k))
+            v[5 + k % 40] = (math.nan, math.inf, -math.inf, -0.0, 1e308, 5e-324)[k % 6]
+            if 700 <= k < 720:
+                v[CYCLE_INDEX["t_s"]] = math.nan if k == 705 else v[CYCLE_INDEX["t_s"]]
+            put.can(now, 0x201 + k % 4, pack(k & 0x7FFF, 1, 2, 3), False, now - 5, 0, 8, "run-x")
+            put.cycle(now, tuple(v))
+            put.wheel_command(now + 1, (v[28], -0.0, math.nan if k % 9 == 0 else 1.5, 2.0), k)
+            put.wheel_feedback(now + 2, v[8:12], v[12:16], (k % 256, 255, 0, 7), (k % 3, 1, 255, 0),
+                               (-1, k % 5, -(2**31), 2**31 - 1))
+            if k % 10 == 0:
+                put.truth(now, v[1], v[2], v[3], v[4])
+            if k % 333 == 0:
+                put.event(now, "info", f"event {k}", k=k)
+        assert ring.dropped == 0
+        return ring
+
+    paths = []
+    for built in (True, False):
+        ring = fill()
+        log = open_run_log(tmp_path / str(built), "case2", "pid", mode="hil", config={}, attachments={}, inline=True,
+                           start_ns=START_NS)
+        if not built:
+            log.run_file.records_built = lambda: False  # type: ignore[method-assign]  # (one by one)
+        assert RunFile.records_built(log.run_file) and log.run_file.records_built() is built
+        while ring.backlog:
+            process_writer.drain(ring, log, 413)
+            log._next_flush = 0.0
+            log.pump()
+        log.set_summary({"stopped_by": "end"})
+        res = log.close()
+        assert res.error is None and res.dropped == 0
+        paths.append(res.path)
+        ring.close()
+    a, b = _messages(paths[0]), _messages(paths[1])
+    assert len(a) > 6000 and a[:-1] == b[:-1]  # (all but the closing event, stamped when each log closed)
 
 
 def test_an_inline_logger_that_cannot_write_counts_the_rest_and_leaves_a_torn_file(tmp_path):

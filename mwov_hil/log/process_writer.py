@@ -16,10 +16,11 @@ import struct
 import sys
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
+from mwov_hil.log import channels as ch
 from mwov_hil.log.bus_load import RunLoadMeter
 
 from mwov_hil.log.errors import LogError
@@ -70,11 +71,31 @@ def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
     cols = _can_columns(ring, can_offs) if can_offs else None
     bulk = _can_bulk(log, cols) if cols is not None else None
     put = log.run_file.put_record if bulk is not None else None
+    cyc, cmd, fb = _built(ring, log, recs, h_cycle, h_cmd, h_fb)
+    if cyc is not None:
+        cyc_t0, cyc_t, cyc_ts, cyc_lt, cyc_rec, cyc_v = cyc
+        cycle_built = log.run_file.cycle_built
+    if cmd is not None:
+        cmd_t, cmd_rec = cmd
+        put_cmd = log.run_file.put_record
+    if fb is not None:
+        fb_t, fb_data = fb
+        feedback_built = log.run_file.feedback_built
+    kc = km = kf = 0  # the next built cycle, command and feedback
     written: list[int] = []  # the CAN records written, for the bus-load meter
     add_can = written.append
     for i, (rtype, off) in enumerate(recs):
         try:
-            if rtype == T_CAN:
+            if rtype == T_CYCLE and cyc is not None:
+                kc += 1
+                cycle_built(cyc_t0, cyc_t[kc - 1], cyc_ts[kc - 1], cyc_lt[kc - 1], cyc_rec[kc - 1], cyc_v[kc - 1])
+            elif rtype == T_FB and fb is not None:
+                kf += 1
+                feedback_built(fb_t[kf - 1], fb_data[kf - 1])
+            elif rtype == T_CMD and cmd is not None:
+                km += 1
+                put_cmd(ch.WHEELS_COMMAND, cmd_t[km - 1], cmd_rec[km - 1])
+            elif rtype == T_CAN:
                 if bulk is not None:
                     put(*bulk())  # type: ignore[misc]  # (set with bulk)
                 else:
@@ -122,6 +143,58 @@ def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
         _meter_frames(log.load_meter, cols if len(written) == len(can_offs) else _can_columns(ring, written))
     ring.release()
     return len(recs)
+
+
+def _built(ring: Ring, log: RunLogger, recs: list[tuple[int, int]], h_cycle: Any, h_cmd: Any,
+           h_fb: Any) -> tuple[Any, Any, Any]:
+    """The drain's cycle, command and feedback messages built together by numpy from the ring's slots (RunFile's
+    cycle_records, command_records, feedback_payloads), each kind None where it goes one by one: the file does not
+    build them (lockstep, ROS 2), or the logger's handler for it does more than the file's (a live view, a split
+    run's roll after each feedback)."""
+    rf = log.run_file
+    if not rf.records_built():
+        return None, None, None
+    cyc = cmd = fb = None
+    if h_cycle == rf.cycle:
+        offs = [off for rtype, off in recs if rtype == T_CYCLE]
+        if offs:
+            raw = _slot_rows(ring, offs, F_CYCLE.size)
+            t, v = raw[:, :8].copy().view("<i8")[:, 0], raw[:, 8:].copy().view("<f8")
+            got = rf.cycle_records(t, v)
+            cyc = None if got is None else (*got, v)
+    if h_cmd == rf.wheel_command:
+        offs = [off for rtype, off in recs if rtype == T_CMD]
+        if offs:
+            raw = _slot_rows(ring, offs, F_CMD.size)  # t, 4 torques, the counter (uint8)
+            vals = np.empty((len(offs), 36), dtype=np.uint8)
+            vals[:, :32] = raw[:, 8:40]
+            vals[:, 32:] = raw[:, 40:41].astype("<u4").view(np.uint8)
+            t = raw[:, :8].copy().view("<i8")[:, 0]
+            got_c = rf.command_records(t, vals)
+            cmd = None if got_c is None else (t.tolist(), got_c)
+    if h_fb == rf.wheel_feedback:
+        offs = [off for rtype, off in recs if rtype == T_FB]
+        if offs:
+            raw = _slot_rows(ring, offs, F_FB.size)  # t, 8 doubles, 4 counters and 4 status (uint8), 4 ages
+            vals = np.empty((len(offs), 112), dtype=np.uint8)
+            vals[:, :64] = raw[:, 8:72]
+            vals[:, 64:80] = raw[:, 72:76].astype("<u4").view(np.uint8).reshape(len(offs), 16)
+            vals[:, 80:96] = raw[:, 76:80].astype("<u4").view(np.uint8).reshape(len(offs), 16)
+            vals[:, 96:] = raw[:, 80:96]
+            got_f = rf.feedback_payloads(vals)
+            fb = None if got_f is None else (raw[:, :8].copy().view("<i8")[:, 0].tolist(), got_f)
+    return cyc, cmd, fb
+
+
+def _slot_rows(ring: Ring, offs: list[int], nbytes: int) -> np.ndarray:
+    """The first `nbytes` of the payloads at these offsets, one row each (a copy: the slots are released after)."""
+    first = 64 + 16  # the payload of slot 0 (ring.py's layout)
+    idx = (np.array(offs, dtype=np.int64) - first) // ring.slot
+    view = np.ndarray((ring.n, nbytes), dtype=np.uint8, buffer=ring.mm, offset=first, strides=(ring.slot, 1))
+    try:
+        return view[idx]
+    finally:
+        del view  # (no export of the map outlives the drain: the ring can close)
 
 
 #: the ring's CAN record (F_CAN: t_ns, id, tx, len, bus_t_ns, data, flags, dlc, bus length, bus), by field: (offset

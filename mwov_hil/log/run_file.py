@@ -379,6 +379,10 @@ class RunFile:
         self._rec_cycle = schemas.CONTROL.record_encoder(self.cid[ch.CONTROL])
         self._rec_cmd = schemas.WHEEL_COMMAND.record_encoder(self.cid[ch.WHEELS_COMMAND])
         self._rec_fb = schemas.WHEEL_FEEDBACK.record_encoder(self.cid[ch.WHEELS_FEEDBACK])
+        head = struct.Struct(schemas.MCAP_MESSAGE_HEAD).pack
+        fb_len, fb_cid = 22 + schemas.WHEEL_FEEDBACK.size, self.cid[ch.WHEELS_FEEDBACK]
+        #: the head of a WheelFeedback message's record (log time, publish time): feedback_built
+        self._fb_head: Callable[[int, int], bytes] = lambda lt, pt: head(5, fb_len, fb_cid, 0, lt, pt)
         self._finished = False
         #: called with (topic, log_time_ns, payload) of every message written: the live Foxglove view
         #: (foxglove_live.FoxgloveLive.put, which never raises)
@@ -591,13 +595,55 @@ class RunFile:
             lt = (t0 or 0) + _ns(t_s)  # cycle_ns(t_s) once t0 is set
             rec: bytes | None = self._rec_cycle(lt, lt, *values)
             self.t0_ns = t0
+            self._cycle_written(t_ns, t_s, lt, rec, None, values)
         else:
             data = schemas.CONTROL.encode(values)
-            rec = None
             t_s = float(values[_T])
             if self.t0_ns is None:
                 self.t0_ns = int(t_ns) - _ns(t_s)
-            lt = self.cycle_ns(t_s)
+            self._cycle_written(t_ns, t_s, self.cycle_ns(t_s), None, data, values)
+
+    def records_built(self) -> bool:
+        """Do `cycle_records`, `command_records` and `feedback_payloads` build here (a wall or run clock, no ROS 2
+        channels, mcap's fast path)? Else the records go one by one through cycle, wheel_command and
+        wheel_feedback."""
+        return self._put_rec is not None and self._r2 is None and self.clock != "lockstep"
+
+    def cycle_records(self, t_ns: Any, values: Any) -> tuple[int, list[int], list[float], list[int],
+                                                              list[bytes]] | None:
+        """`cycle` of k cycle records at once, encoded by numpy, not written: (t0, wall stamps, t_s, log times,
+        records), for `cycle_built` of each in the run's order. `t_ns` (k,) int64, `values` (k, n) float64 (the
+        ring's). None where `cycle` one by one must do it: not `records_built`, a t_s that is not finite, or a
+        stamp the struct would refuse."""
+        import numpy as np
+
+        if not self.records_built():
+            return None
+        t = np.asarray(t_ns, dtype=np.int64)
+        v = np.ascontiguousarray(values, dtype=np.float64)
+        t_s = v[:, _T]
+        x = t_s * 1e9
+        if not len(t) or not np.isfinite(x).all() or (np.abs(x) >= 2.0 ** 62).any():
+            return None
+        ns = np.maximum(np.rint(x), 0.0).astype(np.int64)  # _ns: round half to even, at least 0
+        t0 = int(t[0]) - int(ns[0]) if self.t0_ns is None else self.t0_ns
+        if abs(t0) >= 1 << 62:
+            return None
+        lt = ns + t0
+        if (lt < 0).any():
+            return None
+        recs = schemas.CONTROL.records(self.cid[ch.CONTROL], lt, v.view(np.uint8))
+        return t0, t.tolist(), t_s.tolist(), lt.tolist(), recs
+
+    def cycle_built(self, t0: int, t_ns: int, t_s: float, lt: int, record: bytes, values: Any) -> None:
+        """`cycle` of one record `cycle_records` built (`values`: its row, for the poses), in the run's order."""
+        self.t0_ns = t0
+        self._cycle_written(t_ns, t_s, lt, record, None, values)
+
+    def _cycle_written(self, t_ns: int, t_s: float, lt: int, rec: bytes | None, data: bytes | None,
+                       values: Any) -> None:
+        """A cycle's message (its whole record, or its data) and what follows from it: the run's clock, the poses
+        at 100 Hz, truth held for it."""
         if self._last_t_s is not None and lt > self._last_run:
             self._period_ns = lt - self._last_run
         self._last_t_s, self._last_wall, self._last_run = t_s, int(t_ns), lt
@@ -607,6 +653,7 @@ class RunFile:
         if rec is not None:
             self._put_rec(ch.CONTROL, lt, rec)  # type: ignore[misc]  # (set whenever rec is)
         else:
+            assert data is not None
             self._put(ch.CONTROL, lt, data, lt)
         r2 = self._r2
         if r2 is not None:
@@ -614,23 +661,51 @@ class RunFile:
         bucket = _bucket(t_s)
         if bucket != self._pose_bucket:
             self._pose_bucket = bucket
-            self._put(ch.POSE_REFERENCE, lt, self._pose_bytes(lt, values[_RX], values[_RY], values[_RP]), lt)
-            self._put(ch.POSE_ESTIMATE, lt, self._pose_bytes(lt, values[_EX], values[_EY], values[_EP]), lt)
+            # (float: a row of the ring's values is numpy's; a float of a float is itself)
+            rx, ry, rp = float(values[_RX]), float(values[_RY]), float(values[_RP])
+            ex, ey, ep = float(values[_EX]), float(values[_EY]), float(values[_EP])
+            self._put(ch.POSE_REFERENCE, lt, self._pose_bytes(lt, rx, ry, rp), lt)
+            self._put(ch.POSE_ESTIMATE, lt, self._pose_bytes(lt, ex, ey, ep), lt)
             if r2 is not None:
-                self._put_ros("/pose_reference", lt, r2.encode_pose_stamped(lt, *_pose7(values[_RX], values[_RY],
-                                                                                         values[_RP])), lt)
-                ex, ey, ep = float(values[_EX]), float(values[_EY]), float(values[_EP])
+                self._put_ros("/pose_reference", lt, r2.encode_pose_stamped(lt, *_pose7(rx, ry, rp)), lt)
                 tw = r2.twist_from_poses(self._odom_prev, lt, ex, ey, ep)
                 self._odom_prev = (lt, ex, ey, ep)
                 self._put_ros("/odom", lt, r2.encode_odometry(lt, *_pose7(ex, ey, ep), *tw), lt)
             if not self._truth_seen and bucket != self._tf_bucket:
                 self._tf_bucket = bucket
-                self._put(ch.TF, lt, self._tf_bytes(lt, values[_EX], values[_EY], values[_EP]), lt)
+                self._put(ch.TF, lt, self._tf_bytes(lt, ex, ey, ep), lt)
         self._fb_due = True
         if self._truth_held:  # truth stamped with an earlier cycle, and the run went on: it was in the run
             held, self._truth_held = self._truth_held, []
             for item in held:
                 self._write_truth(*item[1:])
+
+    def command_records(self, t_ns: Any, values: Any) -> list[bytes] | None:
+        """`wheel_command` of k commands at once, not written: their records, for `put_record(WHEELS_COMMAND, t,
+        record)` of each (log time: the wall stamp `t_ns`). `values` (k, 36) uint8: the four torques (float64) and
+        the counter (uint32), little-endian. None where `records_built` is not, or a stamp the struct refuses."""
+        import numpy as np
+
+        t = np.asarray(t_ns, dtype=np.int64)
+        if not self.records_built() or not len(t) or (t < 0).any():
+            return None
+        return schemas.WHEEL_COMMAND.records(self.cid[ch.WHEELS_COMMAND], t, values)
+
+    def feedback_payloads(self, values: Any) -> list[bytes] | None:
+        """The WheelFeedback messages of k feedback records at once (their data: the log time is known only in
+        the run's order), for `feedback_built` of each. `values` (k, 112) uint8: angles and velocities (float64),
+        counters and status (uint32), ages (int32), little-endian. None where `records_built` is not."""
+        if not self.records_built() or not len(values):
+            return None
+        rows = schemas.WHEEL_FEEDBACK.payload_rows(values)
+        blob, s = rows.tobytes(), rows.shape[1]
+        return [blob[i:i + s] for i in range(0, len(blob), s)]
+
+    def feedback_built(self, t_ns: int, payload: bytes) -> None:
+        """`wheel_feedback` of one message `feedback_payloads` built, in the run's order."""
+        lt = self._last_run if self._fb_due else self.run_ns(t_ns)
+        self._fb_due = False
+        self._put_rec(ch.WHEELS_FEEDBACK, lt, self._fb_head(lt, lt) + payload)  # type: ignore[misc]
 
     def wheel_command(self, t_ns: int, torques_nm: Sequence[float], counter: int) -> None:
         lt = self.run_ns(t_ns)

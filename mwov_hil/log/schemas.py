@@ -162,6 +162,33 @@ class FixedLayout:
 
         return enc
 
+    def payload_rows(self, values: np.ndarray) -> np.ndarray:
+        """`encode` of k messages at once from their value bytes: `values` (k, n) uint8, each row the values
+        packed little-endian in field order with the codes of `values_struct` (what `values_struct.pack` gives);
+        returns the (k, size) uint8 matrix of the messages (the tags in place)."""
+        k = len(values)
+        out = np.empty((k, self.size), dtype=np.uint8)
+        out[:, self.tag_pos] = self._tag_arr
+        out[:, self.val_pos] = values
+        return out
+
+    def records(self, channel_id: int, log_times: np.ndarray, values: np.ndarray) -> list[bytes]:
+        """`record_encoder(channel_id)(t, t, *flat)` of k messages at once (log and publish time both
+        `log_times`, int64 (k,)), from their value bytes as `payload_rows` takes them: the same bytes."""
+        k = len(values)
+        h = MCAP_MESSAGE_HEAD_SIZE
+        m = np.zeros((k, h + self.size), dtype=np.uint8)
+        m[:, 0] = 5
+        m[:, 1:9] = np.frombuffer(struct.pack("<Q", 22 + self.size), dtype=np.uint8)
+        m[:, 9:11] = np.frombuffer(struct.pack("<H", channel_id), dtype=np.uint8)
+        lt = np.ascontiguousarray(log_times, dtype="<i8").view(np.uint8).reshape(k, 8)
+        m[:, 15:23] = lt
+        m[:, 23:31] = lt
+        m[:, h:] = self.payload_rows(values)
+        blob = m.tobytes()
+        s = h + self.size
+        return [blob[i:i + s] for i in range(0, k * s, s)]
+
     def encode_rows(self, columns: Sequence[np.ndarray]) -> list[bytes]:
         """Vectorised encode of many messages: one array per *value* (len n_values), each (k,)."""
         k = len(columns[0]) if columns else 0
