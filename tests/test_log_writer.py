@@ -288,3 +288,46 @@ def test_a_batch_producers_writer_sleeps_until_woken_yet_keeps_its_flush_and_eve
     res = log.close()
     assert res.error is None and res.dropped == 0
     assert res.counts[ch.CONTROL] == 300 and load_run(res.path).counts[ch.CONTROL] == 300
+
+
+def test_message_index_pairs_added_in_batches_and_one_at_a_time_keep_their_order(tmp_path):
+    """The chunk's message index holds a batch's pairs as arrays (`_fast_add_records`) and single pairs as tuples
+    (`_fast_add_record`); mixed in one chunk, in either order, the file is mcap's own add_message's, byte for byte."""
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from mwov_hil.log.run_file import _MSG_HEAD, INDEX_TYPES, _fast_add_record, _fast_add_records
+
+    def writer(buf):
+        w = Writer(buf, chunk_size=1 << 20, compression=CompressionType.ZSTD, index_types=INDEX_TYPES)
+        w.start(profile="x", library="y")
+        sid = w.register_schema(name="s", encoding="protobuf", data=b"")
+        return w, [w.register_channel(f"/c{i}", "protobuf", sid) for i in range(3)]
+
+    msgs = [(k % 3, 1_000 + 7 * k - (k % 5), bytes([k % 256]) * (k % 11)) for k in range(300)]
+    ref, got = io.BytesIO(), io.BytesIO()
+    w, cids = writer(ref)
+    for i, (c, t, data) in enumerate(msgs):
+        if i == 70:
+            w.flush()  # (where the other closes its chunk)
+        w.add_message(cids[c], t, data, t)
+    w.finish()
+    w, cids = writer(got)
+    one, many = _fast_add_record(w, 1 << 20), _fast_add_records(w, 1 << 20)
+    assert one is not None and many is not None
+    rec = [_MSG_HEAD.pack(5, 22 + len(d), cids[c], 0, t, t) + d for c, t, d in msgs]
+    k = 0
+    for step, size in enumerate([40, 1, 1, 25, 3, 60, 1, 70, 99]):  # batches and single records in turn
+        part = list(range(k, min(k + size, len(msgs))))
+        if size == 1 or step % 4 == 2:
+            for i in part:
+                one(cids[msgs[i][0]], msgs[i][1], rec[i])
+        else:
+            many([cids[msgs[i][0]] for i in part], [msgs[i][1] for i in part], [rec[i] for i in part])
+        k += size
+        if k == 70:
+            w.flush()  # (a chunk closes in the middle)
+    assert k >= len(msgs)
+    w.finish()
+    assert got.getvalue() == ref.getvalue()

@@ -134,14 +134,40 @@ _MSG_HEAD = struct.Struct("<BQHIQQ")  # Message record: opcode 0x05, length, cha
 class _PackedMessageIndex(MessageIndex):
     """mcap's MessageIndex with its (log time, offset) pairs packed in one struct.pack: the same record bytes.
     mcap 1.6.0 writes each pair with two `write8` calls (two packs, two writes) when a chunk closes: ~1 us per
-    message, every message of the run."""
+    message, every message of the run. A batch of pairs (`_fast_add_records`) is kept as two uint64 arrays in
+    `batches` (no tuple per message) and written as they are; `records` holds those added one at a time, and
+    takes the batches first where the two meet (`flat`), so the pairs keep their order."""
+
+    def __init__(self, channel_id: int, records: list[tuple[int, int]]) -> None:
+        super().__init__(channel_id=channel_id, records=records)
+        self.batches: list[tuple[Any, Any]] = []
+
+    def flat(self) -> list[tuple[int, int]]:
+        """`records` with the batches' pairs moved into it, in order."""
+        if self.batches:
+            head = [p for t, o in self.batches for p in zip(t.tolist(), o.tolist())]
+            self.records[:0] = head  # (batches only come before one-at-a-time pairs: add_many flattens first)
+            self.batches = []
+        return self.records
 
     def write(self, stream: Any) -> None:
-        recs = self.records
         stream.start_record(Opcode.MESSAGE_INDEX)
         stream.write2(self.channel_id)
-        stream.write4(len(recs) * 16)
-        stream.write(struct.pack(f"<{2 * len(recs)}Q", *itertools.chain.from_iterable(recs)))
+        if self.batches and not self.records:
+            import numpy as np
+
+            pairs = np.empty((sum(len(t) for t, _ in self.batches), 2), dtype="<u8")
+            at = 0
+            for t, o in self.batches:
+                pairs[at:at + len(t), 0] = t
+                pairs[at:at + len(t), 1] = o
+                at += len(t)
+            stream.write4(len(pairs) * 16)
+            stream.write(pairs.tobytes())
+        else:
+            recs = self.flat()
+            stream.write4(len(recs) * 16)
+            stream.write(struct.pack(f"<{2 * len(recs)}Q", *itertools.chain.from_iterable(recs)))
         stream.finish_record()
 
 
@@ -169,7 +195,7 @@ def _fast_add_record(w: Writer, chunk_size: int) -> Callable[[int, int, bytes], 
         mi = indices.get(channel_id)
         if mi is None:
             mi = indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
-        mi.records.append((log_time, off))
+        mi.flat().append((log_time, off))
         if cb.num_messages == 0 or log_time < cb.message_start_time:
             cb.message_start_time = log_time
         if log_time > cb.message_end_time:
@@ -256,7 +282,10 @@ def _fast_add_records(w: Writer, chunk_size: int) -> Callable[[list[int], list[i
             mi = indices.get(cid)
             if mi is None:
                 mi = indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
-            mi.records.extend(zip(tc.tolist(), oc.tolist()))
+            if mi.records:  # (after pairs added one at a time: in order, as tuples)
+                mi.records.extend(zip(tc.tolist(), oc.tolist()))
+            else:
+                mi.batches.append((tc, oc))
             counts[cid] += len(tc)
         lo, hi = int(t.min()), int(t.max())
         if cb.num_messages == 0 or lo < cb.message_start_time:
