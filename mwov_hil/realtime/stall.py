@@ -24,8 +24,10 @@ no name in /dev/shm, so nothing is left behind whoever dies): a header and, per 
 answers "did the host stall between wall times t0 and t1, for how long". The monitor exits when its
 parent does.
 
-Cost: one wake-up per ms per CPU: 0.049 cores for two CPUs here at SCHED_FIFO (bench/bench_bus.py), about 0.035
-for the one thread it had before.
+Cost: one wake-up per ms per CPU: 0.042 cores for two CPUs here at SCHED_FIFO (bench/bench_stall_monitor.py;
+0.050 with one of the watchers on the process's main thread, 0.035 for the one thread it had before). Nearly
+all of it is the kernel's wake-up on this VM, not Python: the same loop compiled (numba, libc's
+clock_nanosleep) cost 0.039 side by side, and its import and load at each start 0.5 s of CPU more.
 """
 
 from __future__ import annotations
@@ -92,15 +94,18 @@ def _name_thread(name: str) -> None:
 
 
 def monitor(fd: int, threshold_ms: float = 2.0, period_s: float = 0.001, fifo: bool = True) -> int:
-    """The monitor's loop (in its own process). Returns when the parent dies or on SIGTERM."""
+    """The monitor's loop (in its own process). Returns when the parent dies or on SIGTERM.
+
+    One watcher thread per CPU; the main thread only waits for them (and takes SIGTERM, which the watchers
+    block): a watcher on the main thread cost ~20 % more CPU (bench/bench_stall_monitor.py)."""
     import signal
 
     from mwov_hil.realtime.sched import set_timer_slack
 
-    stop = [False]
+    stop = [False]  # SIGTERM, or the parent died: every watcher ends at its next wake-up
     signal.signal(signal.SIGTERM, lambda *a: stop.__setitem__(0, True))
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the run decides when we stop
-    set_timer_slack(1)
+    set_timer_slack(1)  # (the watcher threads inherit it)
     fifo_on = False
     if fifo:
         try:
@@ -117,10 +122,10 @@ def monitor(fd: int, threshold_ms: float = 2.0, period_s: float = 0.001, fifo: b
     cpus = (monitored_cpus() + [-1] * n)[:n]  # (the parent sized the record for its CPUs; -1: not pinned)
     wall = time.time_ns
     HEADER.pack_into(mm, 0, MAGIC, n, 0, 0, wall(), wall(), int(fifo_on), thr)
-    gone = threading.Event()  # the parent died: every thread ends
 
     def watch(i: int) -> None:
         cpu = cpus[i]
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})  # (the main thread takes it)
         _name_thread(f"stall-cpu{cpu}" if cpu >= 0 else "stall")
         if cpu >= 0:
             try:
@@ -132,7 +137,7 @@ def monitor(fd: int, threshold_ms: float = 2.0, period_s: float = 0.001, fifo: b
         wakeups = stalls = max_late = 0
         SECTION.pack_into(mm, base, 0, 0, 0, cpu & 0xFFFFFFFF)
         deadline = mono() + period
-        while not stop[0] and not gone.is_set():
+        while not stop[0]:
             left = deadline - mono()
             if left > 0:
                 sleep(left / 1e9)
@@ -151,19 +156,24 @@ def monitor(fd: int, threshold_ms: float = 2.0, period_s: float = 0.001, fifo: b
                     h = _header(mm)
                     HEADER.pack_into(mm, 0, MAGIC, n, 0, 0, h[4], wall(), int(fifo_on), thr)
                     if os.getppid() != parent:
-                        gone.set()
+                        stop[0] = True
         SECTION.pack_into(mm, base, wakeups, stalls, max_late, cpu & 0xFFFFFFFF)
 
     threads = [threading.Thread(target=watch, args=(i,), name=f"stall-cpu{cpus[i]}", daemon=True)
-               for i in range(1, n)]
+               for i in range(n)]
     for t in threads:
         t.start()  # (each inherits SCHED_FIFO from this thread)
+    _name_thread("stall-monitor")
+    if fifo_on:
+        try:  # this thread only waits: below the watchers and every real-time thread of the run
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
     print(f"stall-monitor: ready ({'SCHED_FIFO %d' % FIFO_PRIORITY if fifo_on else 'normal priority'}, "
           f"{n} CPU{'s' if n > 1 else ''})", flush=True)
-    watch(0)
-    gone.set()
-    for t in threads:
-        t.join(1.0)
+    while any(t.is_alive() for t in threads):
+        for t in threads:
+            t.join(0.2)  # (SIGTERM's handler runs in this thread, between these waits)
     h = _header(mm)
     HEADER.pack_into(mm, 0, MAGIC, n, 0, 0, h[4], wall(), int(fifo_on), thr)
     mm.close()
