@@ -143,12 +143,15 @@ def test_the_one_thread_drain_writes_every_message_of_a_lockstep_run_as_the_two_
     def spy(new):  # (which path writes the frames, the cycles, the commands and the feedback)
         can_records = new.run_file.can_records
         new.run_file.can_records = lambda *a: built.append(can_records(*a)) or built[-1]
-        for name, got in made.items():
-            def wrapped(*a, _f=getattr(new.run_file, name), _got=got):
-                _got.append(_f(*a))
-                return _got[-1]
+        def recorded(f, got):
+            def wrapped(*a):
+                got.append(f(*a))
+                return got[-1]
 
-            setattr(new.run_file, name, wrapped)
+            return wrapped
+
+        for name, got in made.items():
+            setattr(new.run_file, name, recorded(getattr(new.run_file, name), got))
 
     s_new, s_old = _both_ways(tmp_path, ring, ref_ring, kw, on_new=spy)  # in small drains, a chunk after each
     assert s_new.error is None and s_old.error is None and s_new.dropped == s_old.dropped == 0

@@ -58,7 +58,8 @@ def drain(ring: Ring, log: RunLogger, limit: int = 20_000) -> int:
     """Write up to `limit` records of the ring into the inline `log`, each as it is unpacked (no queue, no second
     thread: RunLogger.handlers); what a record's write raises goes to the logger's policy (record_failed). The
     drain's CAN frames (most of its records) are read as arrays first: their Message records built by numpy
-    (RunFile.can_records) where the file allows it, and their bits counted by the bus-load meter as a batch."""
+    (RunFile.can_records) where the file allows it, and their bits counted by the bus-load meter as a batch; so are
+    its cycles, commands and feedback (`_built`), whose per-record state the loop then updates in order."""
     mm = ring.mm
     recs = ring.take(limit)
     if log.failed:  # a write failed: what arrives is counted, never written
