@@ -404,6 +404,9 @@ class NativeDrive(DriveSystem):
     def read(self, cycle: int) -> Sequence[Any]:
         now = self.clock()
         live = self.cfg.opt("liveness_s")
+        hb = self.heartbeat_at
+        if now - min(hb[0], hb[1], hb[2], hb[3]) <= live:
+            return self.wheels  # (every heartbeat recent: the loop below would change nothing; this runs every cycle)
         for i, w in enumerate(self.wheels):
             # lockstep: lost only when missing in plant time too (a 0.6 s host stall fault-stopped the 1-hour soak)
             # (the wall-clock test first: it is the cheap one, and this runs every cycle)
