@@ -10,7 +10,6 @@ rejected, and lockstep (where a host stall moves no plant time) is judged by cyc
 
 from __future__ import annotations
 
-from typing import Any
 
 import pytest
 
@@ -18,17 +17,9 @@ from mwov_hil.drives import native_rx
 from mwov_hil.drives.config import DriveConfig, WheelMap
 from mwov_hil.drives.native import NativeDrive
 from mwov_hil.protocol import WHEEL_FEEDBACK_IDS, FeedbackStatus, WheelFeedback, encode_wheel_feedback
+from test_native_rx import ScriptIO  # (the drive's FrameIO reduced to recv_frames, one cycle's frames a call)
 
 SPEED = 20.0  # rad/s: every wheel turning steadily
-
-
-class ScriptIO:
-    def __init__(self) -> None:
-        self.next: list[tuple[Any, Any]] = []
-
-    def recv_frames(self, timeout_s: float = 0.0) -> list[tuple[Any, Any]]:
-        out, self.next = self.next, []
-        return out
 
 
 def _run(fused: bool, lockstep: bool, freeze_s: float) -> tuple[NativeDrive, list[str]]:
