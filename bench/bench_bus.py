@@ -120,6 +120,7 @@ class _Target:
         while self.bus.recv(0.05) is not None:
             pass
         self.i = 0
+        self.round_trips(200)  # (warm-up, not counted: each round opens its targets afresh)
 
     def round_trips(self, n: int) -> np.ndarray:
         out = np.zeros(n)
@@ -167,14 +168,20 @@ def latency(n: int, rounds: int, buses: tuple[str, ...] = BUSES, baseline_py: st
     """`baseline_py`: after each round, the same number of loopback round trips by another checkout's code (its
     own process tree), so old and new alternate in one sitting."""
     buses = tuple(b for b in BUSES if b in buses)
-    targets = {k: _Target(k) for k in buses}
     res: dict[str, list[np.ndarray]] = {k: [] for k in buses}
     base: list[np.ndarray] = []
+    targets: dict[str, _Target] = {}
     try:
         for _ in range(rounds):
+            # (the targets are opened for each round and closed before the baseline's: a real-time emulator holds
+            # the CPUs' wake-up latency for as long as it lives, which would speed up the other checkout's too)
+            targets = {k: _Target(k) for k in buses}
             with GcPause():
                 for k, t in targets.items():
                     res[k].append(t.round_trips(max(1, n // rounds)))
+            for t in targets.values():
+                t.close()
+            targets = {}
             if baseline_py:
                 base.append(_baseline_latency(baseline_py, max(1, n // rounds)))
     finally:
@@ -199,7 +206,7 @@ def latency(n: int, rounds: int, buses: tuple[str, ...] = BUSES, baseline_py: st
         label = "baseline: loopback of " + str(baseline_py)
         print(f"{label:58.58s} {pct(r, 50):8.0f} {pct(r, 99):8.0f} {r.max():9.0f}")
         print("   (baseline: the same round trips by the other checkout's code, its block after each of ours)")
-    print("   target (loopback): p50 <= 100 us, p99 <= 300 us")
+    print("   target (loopback): p50 <= 80 us")
     return out
 
 

@@ -1,4 +1,4 @@
-"""Optional real-time scheduling: SCHED_FIFO, CPU pinning, and keeping the GC out of the loop.
+"""Optional real-time scheduling: SCHED_FIFO, CPU pinning, the CPUs' wake-up latency, and keeping the GC out of the loop.
 
 Everything here is best effort with a clear message: a normal user cannot raise SCHED_FIFO, a
 container may not allow pinning. Never spin at RT priority without yielding: RateLoop sleeps most
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gc
 import os
+import struct
 from dataclasses import dataclass, field
 
 
@@ -19,6 +20,7 @@ class RealtimeSetup:
     messages: list[str] = field(default_factory=list)
     fifo_active: bool = False
     pinned: bool = False
+    idle_latency_held: bool = False  # /dev/cpu_dma_latency held at 0 (see hold_cpu_wake_latency)
 
 
 #: SCHED_FIFO priorities Linux accepts (sched_get_priority_min/max)
@@ -45,8 +47,53 @@ def check_realtime_args(fifo_priority: int | None, cpu: int | None, flag_prio: s
     return None
 
 
-def apply_realtime(fifo_priority: int | None = None, cpu: int | None = None) -> RealtimeSetup:
-    """Try to apply the requested scheduling to the calling process; report what happened."""
+#: the PM QoS device of the CPUs' wake-up latency (Documentation/power/pm_qos_interface.rst): while a process holds it
+#: open with a value written, no CPU enters an idle state whose exit takes longer
+CPU_LATENCY_DEV = "/dev/cpu_dma_latency"
+#: set to "allow" (or "1"): a real-time process leaves the CPUs' idle states alone (a laptop, a shared host)
+ALLOW_IDLE_ENV = "MWOV_HIL_ALLOW_CPU_IDLE"
+_held_fd: int | None = None  # the open request: the kernel drops it when this process exits
+
+
+def hold_cpu_wake_latency(path: str = CPU_LATENCY_DEV) -> tuple[bool, str]:
+    """Ask the kernel to keep every CPU out of idle states slower than 0 us to leave, until this process exits:
+    idle CPUs poll instead of halting. Returns (held, the one-line message for the run's log).
+
+    Why: a frame's reader (the emulator, the controller) sleeps between frames, and the sender's wake-up lands on
+    an idle CPU. Leaving a halt costs that wake-up tens of us (on a VM the halted vCPU is a host thread that
+    must be scheduled again); a polling CPU sees the wake-up at once. Real-time Linux tools do the same
+    (cyclictest holds this device at 0 unless told `--laptop`). It costs power: idle CPUs stay busy while the
+    run lasts. Root (or a udev rule giving the device to the user) may write it; others get the message only."""
+    global _held_fd
+    if _held_fd is not None:
+        return True, f"CPU wake-up latency held at 0 us ({path}): idle CPUs poll rather than halt"
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
+    except OSError as e:
+        return False, (f"CPU idle states left as they are ({path}: {e.strerror}; root or a udev rule may hold it): "
+                       "a wake-up on an idle CPU may cost tens of us")
+    try:
+        os.write(fd, struct.pack("=i", 0))  # (the device takes a binary s32 in us; the request lives while fd is open)
+    except OSError as e:
+        os.close(fd)
+        return False, f"CPU idle states left as they are ({path}: {e.strerror})"
+    _held_fd = fd
+    return True, f"CPU wake-up latency held at 0 us ({path}): idle CPUs poll rather than halt"
+
+
+def release_cpu_wake_latency() -> None:
+    """Drop the request of `hold_cpu_wake_latency` (the kernel also drops it when this process exits)."""
+    global _held_fd
+    if _held_fd is not None:
+        fd, _held_fd = _held_fd, None
+        os.close(fd)
+
+
+def apply_realtime(fifo_priority: int | None = None, cpu: int | None = None,
+                   latency_path: str = CPU_LATENCY_DEV) -> RealtimeSetup:
+    """Try to apply the requested scheduling to the calling process; report what happened. With a SCHED_FIFO
+    priority, the CPUs' wake-up latency is held at 0 too (`hold_cpu_wake_latency`) unless the environment says
+    MWOV_HIL_ALLOW_CPU_IDLE=allow."""
     st = RealtimeSetup(fifo_priority, cpu)
     if cpu is not None:
         try:
@@ -65,6 +112,11 @@ def apply_realtime(fifo_priority: int | None = None, cpu: int | None = None) -> 
                                "running with normal scheduling")
         except (OSError, AttributeError, OverflowError, ValueError) as e:
             st.messages.append(f"SCHED_FIFO unavailable ({e}); running with normal scheduling")
+        if os.environ.get(ALLOW_IDLE_ENV, "").strip().lower() in ("allow", "1", "yes", "true"):
+            st.messages.append(f"CPU idle states left as they are ({ALLOW_IDLE_ENV} is set)")
+        else:
+            st.idle_latency_held, msg = hold_cpu_wake_latency(latency_path)
+            st.messages.append(msg)
     return st
 
 

@@ -205,6 +205,9 @@ class Session:
                     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
                 except OSError:
                     pass
+                from mwov_hil.realtime.sched import release_cpu_wake_latency
+
+                release_cpu_wake_latency()  # (the loop is over: the CPUs may sleep again)
         res.counters = self.node.counters()  # after the shutdown, so they include its frames
         stats = getattr(self.bus, "stats", None)  # the loopback bus counts what it dropped for slow members
         if callable(stats):
