@@ -9,6 +9,7 @@ import math
 import random
 import struct
 import threading
+import time
 import uuid
 
 import can
@@ -306,6 +307,50 @@ def test_a_reply_read_after_a_host_stall_is_the_sample_of_its_command_s_cycle():
         assert d.mode == [10] * 4
         assert [p.rejected for p in d.plausible] == [0] * 4
         assert [w.last_cycle for w in d.wheels] == [89] * 4  # the reply of cycle 88's command
+        assert d.unanswered == 0
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_reply_after_a_whole_host_freeze_is_judged_over_the_time_since_its_command(monkeypatch):
+    """A freeze between the pacer's wake-up and the poll (a VM's whole-host stall) moves the cycle count by one
+    while the wheel moves on for 25 ms. A moteus measures when asked: the reply read after the freeze is the
+    sample of the command before it, and the next one, measured when the command after the freeze reached it,
+    holds the freeze's motion; its window (from the oldest unanswered command's send time to its reading)
+    spans the freeze, so it is not a glitch (this drive needs no freeze credit: drives/base.py
+    `credit_freeze`). The wall clock is the test's (the drive's and the virtual bus's time.time)."""
+    from mwov_hil.drives import FrameIO
+
+    now = [1.7e9]
+    monkeypatch.setattr(time, "time", lambda: now[0])
+    ch = f"m-{uuid.uuid4().hex}"
+    a, b = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
+    try:
+        cfg = build_config("moteus")
+        d = MoteusDrive(FrameIO(a, accept_extended=True, fd=True, brs=True), cfg, 0.001)
+        twin = MoteusDevices(cfg, 0.001, DeviceLimits(30.0, 1.0),
+                             lambda cid, data: b.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False,
+                                                                  is_fd=True, bitrate_switch=True)))
+        speed, t0 = 20.0, now[0]  # rad/s at the wheel: 0.5 rad over the freeze, more than 70 rad/s x 1 ms
+
+        def answer(k: int) -> None:  # the twin measures when the four commands reach it, on the test's clock
+            for _ in range(4):
+                m = b.recv(1.0)
+                assert m is not None
+                if twin.handle(m, now[0] - t0):
+                    twin.send_feedback([speed * (now[0] - t0)] * 4, [speed] * 4, k)
+
+        for k in range(60):
+            now[0] += 0.025 if k == 31 else 0.0  # frozen after cycle 31's wake-up, before its poll
+            d.poll(0.05, k)
+            d.read(k)
+            d.write([0.0] * 4)
+            answer(k)
+            now[0] += 0.001
+        assert d.mode == [10] * 4
+        assert [p.rejected for p in d.plausible] == [0] * 4
+        assert d.wheels[0].angle_rad == pytest.approx(speed * (58 * 0.001 + 0.025), abs=1e-3)
         assert d.unanswered == 0
     finally:
         a.shutdown()

@@ -427,6 +427,32 @@ def test_after_a_host_stall_the_bus_stamps_say_how_long_it_was(wire):
     assert d.plausible[0].rejected == 1 and d.wheels[0].samples == 11
 
 
+@pytest.mark.parametrize("stamps", [True, False], ids=["bus-stamps", "stamps-without-the-freeze"])
+def test_after_a_whole_host_freeze_the_bus_stamps_say_how_long_it_was(wire, stamps):
+    """A freeze between the pacer's wake-up and the poll (a VM's whole-host stall) moves the cycle count by one
+    while the wheel moves on: the estimate after it is stamped 25 ms after the one before, and judged over that
+    (so this drive needs no freeze credit: drives/base.py `credit_freeze` is for the drives whose frames carry
+    no such time). Stamps that do not show the freeze (taken as the test sends them, microseconds apart) leave
+    the cycle count, and the same estimate is rejected."""
+    w = wire(cfg(encoder_rate_ms=1), lockstep=False, stamps=stamps)
+    d = w.drive
+    d.clock = lambda: 50.0
+    t0, v = 1000.0, 20.0
+    for n in range(4):
+        w.heartbeat(n, state=8, timestamp=t0)
+    d.poll(0.05, 0)
+    for k in range(1, 21):
+        _moving(w, 0, [k], v, t0)
+        d.poll(0.05, k)
+    _moving(w, 0, [46], v, t0)  # 25 ms frozen before cycle 21's poll: 0.5 rad, more than 70 rad/s x 1 ms
+    d.poll(0.05, 21)
+    if stamps:
+        assert d.plausible[0].rejected == 0 and w.events == [] and d.wheels[0].samples == 21
+        assert d.wheels[0].angle_rad == pytest.approx(v * 46 * DT, abs=1e-5)
+    else:
+        assert d.plausible[0].rejected == 1 and d.wheels[0].samples == 20
+
+
 def test_an_estimate_after_a_late_heartbeat_is_held_for_the_next_one(wire):
     w = wire(cfg(heartbeat_timeout_s=0.05))
     d = w.drive

@@ -1,5 +1,5 @@
 """The native drive after a whole-host freeze in real time: the plausibility filter judges the first sample over
-the time that passed, not over the one control cycle the count moved (drives/native.py `_credit_freeze`).
+the time that passed, not over the one control cycle the count moved (drives/base.py `credit_freeze`).
 
 A freeze after the pacer's wake-up and before the poll stops the cycle count while the plant (the emulator, a real
 drive) moves on; judged over 1 ms, a wheel's honest 25 ms of motion was rejected three times and then taken as a

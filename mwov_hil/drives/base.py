@@ -160,6 +160,8 @@ class DriveSystem(abc.ABC):
         #: (still enabled, or silent since the request); the run ends non-zero and says so last
         self.not_safe: list[str] = []
         self._hb_seen: list[tuple[float | None, int]] = [(None, 0)] * 4  # (receive time, read() cycle) per wheel
+        self._poll_mark: tuple[float, int] | None = None  # (clock, cycle) of the newest poll (credit_freeze)
+        self.freeze_credits = 0  # polls after which the filters were given the time a frozen host hid
 
     # -- declared parameters -------------------------------------------------------------------
     @staticmethod
@@ -311,6 +313,47 @@ class DriveSystem(abc.ABC):
             raise DriveError(f"interrupted while {what}")
 
     # -- cyclic helpers shared by every kind ---------------------------------------------------
+    def credit_freeze(self, cycle: int) -> int:
+        """Real time, at the start of a poll: time the cycle count did not see since the last poll is given to
+        the plausibility filters. Returns the periods credited (0: none).
+
+        A drive that judges its samples by control cycles alone (its frames carry no time it can use) counts
+        the time since the last accepted sample in cycles. A host that froze after the pacer's wake-up and
+        before the poll (a VM's whole-host stall, 5-20 ms on a shared VM, sometimes more) lets the wheels move
+        on while the cycle count stands still; the first sample after it was judged over one period, rejected
+        three times and taken as a moved position reference (a false re-synchronisation, its jump lost to the
+        odometry). The time between two polls beyond their cycles', in whole periods, moves each filter's last
+        cycle back by as much: a sample is judged over the time that can have passed.
+
+        The filter's last cycle stays moved back until its wheel's next sample is accepted: a sample that comes
+        a poll or two after the freeze is judged over it too. Where a freeze's samples all arrive, queued (a
+        drive that sends on its own clock, every frame judged), the first of them is judged over the whole
+        freeze and each next one over one period, the time between them.
+
+        Lockstep: nothing (a host stall moves no plant time there). A poll in the same cycle as the one
+        before (a start-up wait, a second poll in one cycle) credits nothing either: the host did not start a
+        new cycle late, it waited."""
+        if self.lockstep:
+            return 0
+        now = self.clock()
+        last = self._poll_mark
+        self._poll_mark = (now, cycle)
+        if last is None or cycle == last[1]:
+            return 0
+        extra = int((now - last[0]) / self.dt + 1e-9) - (cycle - last[1])
+        if extra < 2:  # (a period's jitter is the filter's margin's)
+            return 0
+        for p in self.plausible:
+            if p._cycle is not None:
+                p._cycle -= extra
+        self._freeze_credited(extra)
+        self.freeze_credits += 1
+        return extra
+
+    def _freeze_credited(self, extra: int) -> None:  # noqa: B027 - optional hook, deliberately not abstract
+        """`credit_freeze` moved the filters' last cycles back by `extra`: a drive that keeps a copy of their
+        state elsewhere (the native drive's compiled receive step) moves it too. Default: nothing."""
+
     def all_fresh(self) -> bool:
         w = self.wheels
         return w[0].fresh and w[1].fresh and w[2].fresh and w[3].fresh

@@ -91,8 +91,6 @@ class NativeDrive(DriveSystem):
         self.heartbeat_at = [0.0] * 4
         self.heartbeat_cycle = [0] * 4  # the control cycle in which each driver's newest heartbeat came
         self.heartbeats = [0] * 4
-        self._poll_mark: tuple[float, int] | None = None  # (clock, cycle) of the newest poll (_credit_freeze)
-        self.freeze_credits = 0  # polls after which the filters were given the time a frozen host hid
         self.cmd_counter = RollingCounter()
         self.host_counter = RollingCounter()
         self.clamp = ClampStats()
@@ -157,8 +155,7 @@ class NativeDrive(DriveSystem):
         assert self.io is not None
         self._cycle = cycle
         frames = self.io.recv_frames(timeout_s)  # (CAN ID, data) pairs: no Message built where the bus can help it
-        if not self.lockstep:
-            self._credit_freeze(cycle)
+        self.credit_freeze(cycle)  # (real time: a whole-host freeze before this poll; nothing in lockstep)
         if not frames:
             return 0
         if self._rx is None:
@@ -180,32 +177,13 @@ class NativeDrive(DriveSystem):
             return self._poll_python(frames, cycle, True)
         return self._poll_fused(frames, cycle, r if n == 4 else -1)
 
-    def _credit_freeze(self, cycle: int) -> None:
-        """Real time: time the cycle count did not see since the last poll is given to the plausibility filter.
-
-        The filter judges a native sample over the control cycles since the last accepted one (the native frame
-        carries no time). A host that froze after the pacer's wake-up and before this poll (a VM's whole-host
-        stall, 5-20 ms on a shared VM) lets the plant move on while the cycle count stands still; the first sample
-        after it was judged over 1 ms, rejected three times and taken as a moved position reference (a false
-        re-synchronisation, its jump lost to the odometry). The time between two polls beyond their cycles', in
-        whole periods, moves each filter's last cycle back by as much: a sample is judged over the time that can
-        have passed. Lockstep is untouched (a host stall moves no plant time there)."""
-        now = self.clock()
-        last = self._poll_mark
-        self._poll_mark = (now, cycle)
-        if last is None:
-            return
-        extra = int((now - last[0]) / self.dt + 1e-9) - (cycle - last[1])
-        if extra < 2:  # (a period's jitter is the filter's margin's)
-            return
-        for p in self.plausible:
-            if p._cycle is not None:
-                p._cycle -= extra
-        if self._rx is not None:  # (the fused step's copy of the same state, whichever of the two is current)
+    def _freeze_credited(self, extra: int) -> None:
+        """`credit_freeze` (drives/base.py; the native frame carries no time) moved the filters' last cycles back:
+        the fused step's copy of the same state too, whichever of the two is current."""
+        if self._rx is not None:
             si = self._rx_si
             for k in range(4):
                 si[16 * k + native_rx.I_PCYCLE] -= extra
-        self.freeze_credits += 1
 
     def _poll_fused(self, frames: list[tuple[int, bytes]], cycle: int, first: int) -> int:
         """The compiled feedback step (drives/native_rx.py) on the cycle's frames, four at a time; the frames it

@@ -14,9 +14,10 @@ the earliest the last accepted sample can have been taken to the latest this one
 (after its command was sent, before it was read: a host stalled between a query and its reply, the
 cycle count standing still while the wheel moves, is not a glitch), an ODrive estimate (its bus
 timestamp: a host stall delivers the stall's frames in one poll, in one cycle, 10 ms apart by their
-stamps). So after a stall the first sample is judged over the whole stall. The native drive, whose frames carry
-no time, gives its filters the time between two polls beyond their cycles' (drives/native.py `_credit_freeze`): a
-host that froze between the pacer's wake-up and the poll does not make the plant's motion in the freeze a glitch.
+stamps). So after a stall the first sample is judged over the whole stall. The drives whose frames carry no
+time they can use (native, CiA 402, DJI C620) give their filters the time between two polls beyond their cycles'
+(drives/base.py `credit_freeze`): a host that froze between the pacer's wake-up and the poll does not make the
+wheels' motion in the freeze a glitch.
 
 Nothing is accepted because the filter forgot its last sample: `max_run` rejections in a row are
 taken as real (re-synchronise, so a genuine jump cannot lock a wheel out for ever), and that is

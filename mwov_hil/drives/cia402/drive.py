@@ -598,6 +598,9 @@ class Cia402Drive(DriveSystem):
         if self.io is None or self.net is None:
             return 0
         self._cycle = cycle
+        # real time: a whole-host freeze before this poll stood the cycle count still while the wheels moved;
+        # the TPDOs of the SYNC sent below are sampled after it (base.credit_freeze; nothing in lockstep)
+        self.credit_freeze(cycle)
         if self.lifecycle == "active" and cycle > self._sync_cycle:
             self._sync_cycle = cycle
             self._got = set()

@@ -218,6 +218,9 @@ class DjiC620Drive(DriveSystem):
             return 0
         self._cycle = cycle
         msgs = self.io.recv(timeout_s)
+        # real time: a whole-host freeze before this poll stood the cycle count still while the ESCs sent on;
+        # what the receive queue kept of it is judged from the first frame on (base.credit_freeze)
+        self.credit_freeze(cycle)
         n = 0
         for m in msgs:
             esc = m.arbitration_id - FEEDBACK_BASE
