@@ -50,6 +50,10 @@ from plant_emulator.devices import DeviceLimits, DeviceSet, get_device_class, na
 from plant_emulator.devices.setup import DeviceSetup, wired
 from plant_emulator.faults import FaultInjector
 
+#: at most this many periods' feedback a late real-time pass sends (`_step_and_answer`; the rest is a real gap)
+MAX_CATCH_UP = 50
+
+
 @dataclass(frozen=True)
 class EmulatorConfig:
     """:param drives: which drive protocol the emulated drivers speak, with its wheel map."""
@@ -388,9 +392,12 @@ class PlantEmulator:
         return None
 
     # -- plant --------------------------------------------------------------------------------
-    def advance(self, periods: int = 1) -> None:
+    def advance(self, periods: int = 1, answer: int = 0) -> None:
+        """The plant over `periods` periods; `answer`: the feedback sent after each of the last `answer` steps but
+        the final one (`_step_and_answer`'s catch-up; the final one's the caller sends)."""
         if not self.devices.running:
             return
+        first_answer = periods - 1 - answer
         if self._compiled and periods >= 1:
             step, plant, dt = self.devices.step_compiled, self.plant, self.dt  # type: ignore[attr-defined]
             for j in range(periods):
@@ -398,12 +405,16 @@ class PlantEmulator:
                 if j == 0:
                     self._zero_clock(zero)
                 self._stepped()
+                if first_answer <= j < periods - 1:
+                    self.send_feedback(None)
             return
         u = self.devices.torques(self.plant.state[4:8])
         self._zero_clock(u == [0.0, 0.0, 0.0, 0.0])
-        for _ in range(periods):
+        for j in range(periods):
             self.plant.step(u, self.dt)
             self._stepped()
+            if first_answer <= j < periods - 1:
+                self.send_feedback(None)
 
     def _step_and_answer(self, periods: int, glitch: dict[int, float] | None) -> None:
         """`advance(periods)` (none: 0), then `send_feedback(glitch)`. With the compiled period, a ground-truth frame
@@ -413,9 +424,18 @@ class PlantEmulator:
         hold = self._compiled and periods > 0 and self.cfg.truth_id is not None and self.steps % te + periods >= te
         if hold:
             self._hold()
+        # A driver that sends every period on its own clock (`feedback_every_period`): a late pass sends the feedback
+        # of the periods it passed too (the last MAX_CATCH_UP; the rest is a real gap). One frame with the state
+        # `periods` later, its counter one on, made the host see the pass's motion arrive between two of its
+        # control cycles: after a pass late between its clock read and its send (a VM's vCPU stolen), the host
+        # took the late frame in one cycle and this one in the next, 10 ms of motion "in 1 ms" (rejected three
+        # times, then a false re-synchronisation).
+        catch_up = 0
+        if periods > 1 and self.devices.feedback_every_period and not self.cfg.lockstep:
+            catch_up = min(periods - 1, MAX_CATCH_UP)
         try:
             if periods:
-                self.advance(periods)
+                self.advance(periods, catch_up)
             self.send_feedback(glitch)
         finally:
             if hold:

@@ -250,5 +250,9 @@ def test_a_truth_frame_due_goes_out_with_the_feedback_in_one_send():
     fb = list(WHEEL_FEEDBACK_IDS)
     truth = [i for i, _ in got[True][0]].count(GROUND_TRUTH_POSE_ID)
     assert truth == 2
-    assert got[True][1] == [fb, fb, fb, [GROUND_TRUTH_POSE_ID] + fb, [GROUND_TRUTH_POSE_ID] + fb, fb]
-    assert len(got[False][1]) == 6  # (the Python period: the truth frames went alone, through bus.send)
+    # (a late pass sends every period's feedback, each after its own step: 23 periods, 23 feedback sets; where a
+    # truth frame falls due they all go in the one send, the truth frame after its step's)
+    gt = GROUND_TRUTH_POSE_ID
+    assert [i for i, _ in got[True][0]].count(fb[0]) == 23
+    assert got[True][1] == [fb] * 9 + [[gt] + fb] + [fb * 9 + [gt] + fb * 3] + [fb]
+    assert len(got[False][1]) == 23  # (the Python period: the truth frames went alone, through bus.send)

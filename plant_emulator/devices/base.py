@@ -71,6 +71,11 @@ class DeviceSet(abc.ABC):
     has_heartbeat: ClassVar[bool] = True
     #: feedback only in answer to a host frame (CANopen SYNC), never on the emulator's clock
     sync_driven: ClassVar[bool] = False
+    #: the drivers send their feedback every period on their own clock, whatever the host does (a real driver's
+    #: timer does not stall): in real time a pass of the emulator's loop that came late sends the feedback of
+    #: every period it passed, each after its own plant step (`PlantEmulator._step_and_answer`); a twin that
+    #: catches up itself leaves this False
+    feedback_every_period: ClassVar[bool] = False
     #: the protocol's frames have 29-bit IDs (the emulator passes them to `handle`)
     accepts_extended: ClassVar[bool] = False
     #: set by the emulator before the run: lockstep (a command period is one plant step)

@@ -195,6 +195,7 @@ class NativeDriver:
 
 class NativeDevices(DeviceSet):
     name = "native"
+    feedback_every_period = True  # WheelFeedback at 1 kHz on the driver's own timer
     classic_only = True
 
     @classmethod
