@@ -11,8 +11,9 @@ by the drive's own poll; the host's clock is the test's. How each device's frame
   arrive, queued (the emulated ESCs send what their late loop missed), they are one period apart and were never
   the bug; a receive FIFO that overwrote its oldest frames in the freeze puts the gap before the first frame read
   after it, which the credit covers.
-Control cases: the same jump with no time passing is still rejected, and lockstep (where a host stall moves no
-plant time) is judged by cycles as before.
+Control cases: lockstep (where a host stall moves no plant time) is judged by cycles as before, and for CiA 402
+the same jump with no time passing is still rejected (for the C620 such a jump is the unwrap's first: angle and
+speed disagree).
 """
 
 from __future__ import annotations
@@ -130,13 +131,14 @@ def test_cia402_the_same_jump_without_the_time_is_still_rejected(cia402, case):
 
 # -- DJI C620 ------------------------------------------------------------------------------------------------
 DT = 1e-3
-C620_SPEED = 4.5  # rad/s at the wheel (set by each scenario)
 
 
 class _C620:
-    """A host C620 drive (real time, active) and four emulated ESCs, the ESCs' clock in 1 ms periods."""
+    """A host C620 drive (real time, active) and four emulated ESCs, the ESCs' clock in 1 ms periods, every wheel
+    turning at `speed` (rad/s)."""
 
-    def __init__(self, lockstep: bool = False, gear_ratio: float | None = None) -> None:
+    def __init__(self, lockstep: bool = False, gear_ratio: float | None = None, speed: float = 4.5) -> None:
+        self.speed = speed
         self.events: list[str] = []
         cfg = build_config("dji-c620") if gear_ratio is None else build_config("dji-c620", gear_ratio=gear_ratio)
         self.now = 100.0
@@ -150,21 +152,17 @@ class _C620:
         self.k = 0  # the ESCs' period
         self.cycle = 0  # the host's control cycle
         self.io.send(0x200, bytes(8))  # a zero-current group frame: the twin's plant clock runs
-        self.offset = 0.0  # rad added to every wheel's true angle (a glitch the ESCs send)
 
-    def esc_periods(self, n: int, *, keep: str = "all", kept: int = 0) -> None:
-        """The ESCs run `n` periods with the wheels at C620_SPEED, through the twin's loop step (tick +
-        send_feedback). `keep`: "oldest" / "newest", the receive queue keeps only the first / last `kept`
-        periods' frames of these (a controller's FIFO that overflowed, or that overwrites its oldest)."""
+    def esc_periods(self, n: int, *, kept_newest: int | None = None) -> None:
+        """The ESCs run `n` periods, through the twin's loop step (tick + send_feedback). `kept_newest`: the receive
+        FIFO keeps only the last so many periods' frames of these (one that overwrites its oldest when full)."""
         start = len(self.io.queue)
         for _ in range(n):
             self.k += 1
             self.dev.tick(self.now, self.k)
-            self.dev.send_feedback([C620_SPEED * self.k * DT + self.offset] * 4, [C620_SPEED] * 4, self.k)
-        if keep == "oldest":
-            del self.io.queue[start + 4 * kept:]
-        elif keep == "newest":
-            del self.io.queue[start:len(self.io.queue) - 4 * kept]
+            self.dev.send_feedback([self.speed * self.k * DT] * 4, [self.speed] * 4, self.k)
+        if kept_newest is not None:
+            del self.io.queue[start:len(self.io.queue) - 4 * kept_newest]
 
     def poll(self, step_s: float = DT) -> int:
         self.now += step_s
@@ -177,19 +175,17 @@ class _C620:
             self.poll()
 
     def truth(self) -> float:
-        return C620_SPEED * self.k * DT
+        return self.speed * self.k * DT
 
 
 def _fifo_kept_newest(gear_ratio: float | None, speed: float, lockstep: bool = False) -> _C620:
     """A 30 ms freeze of the whole host in which the receive FIFO kept the newest 3 ms of frames and overwrote the
-    rest: the poll after it reads those, stamped at once; 28 ms of motion lie between the last frame before and
+    rest: the poll after it reads those, stamped at once; 29 ms of motion lie between the last frame before and
     the first after."""
-    global C620_SPEED
-    C620_SPEED = speed
-    r = _C620(lockstep, gear_ratio)
+    r = _C620(lockstep, gear_ratio, speed)
     r.steady(20)
     r.now += 0.030
-    r.esc_periods(31, keep="newest", kept=3)
+    r.esc_periods(31, kept_newest=3)
     r.poll()
     r.steady(5)
     return r
