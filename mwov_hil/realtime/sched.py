@@ -1,4 +1,4 @@
-"""Optional real-time scheduling: SCHED_FIFO, CPU pinning, the CPUs' wake-up latency, and keeping the GC out of the loop.
+"""Optional real-time scheduling: SCHED_FIFO, CPU pinning, the CPUs' wake-up latency, the GC out of the loop.
 
 Everything here is best effort with a clear message: a normal user cannot raise SCHED_FIFO, a
 container may not allow pinning. Never spin at RT priority without yielding: RateLoop sleeps most
