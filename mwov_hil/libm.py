@@ -6,65 +6,95 @@ its own for some of these, chosen at import by the CPU: on a CPU with AVX-512 it
 libm's in the last bit for about 5 % of arguments (log, expm1 and arctan2 too; measured on an AMD EPYC with
 AVX-512, numpy 2.4). On x86-64 without AVX-512 they are libm's. So each function here is numpy's own ufunc
 where a probe at first use finds it equal to `math`'s on this machine (no cost), and otherwise a loop over
-libm: compiled by numba where it is installed (the kernels' own calls), else `math`'s function per element.
+libm: compiled by numba where it is installed (the kernels' own calls; numba imported at the first such need),
+else `math`'s function per element.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
 Arr = np.ndarray
 
-try:  # pragma: no cover - depends on the environment (as control/batch/jit.py: MWOV_HIL_NO_NUMBA switches it off)
-    if os.environ.get("MWOV_HIL_NO_NUMBA"):
-        raise ImportError("disabled by MWOV_HIL_NO_NUMBA")
-    import numba
+# each a plain loop over libm, compiled by numba on first need (fastmath off: no vectorised substitute, the same
+# call as math's); numba is imported then, not with this module, so a command that never needs a loop (a sweep on
+# the compiled engines, whose kernels call libm themselves) does not pay its import here
+def _exp_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
+    for i in range(x.size):
+        out[i] = math.exp(x[i])
 
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    HAVE_NUMBA = False
 
-if HAVE_NUMBA:  # pragma: no branch - depends on the environment
+def _expm1_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
+    for i in range(x.size):
+        out[i] = math.expm1(x[i])
 
-    # each a plain loop over libm (fastmath off: no vectorised substitute, the same call as math's)
-    @numba.njit(cache=True)
-    def _exp_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
-        for i in range(x.size):
-            out[i] = math.exp(x[i])
 
-    @numba.njit(cache=True)
-    def _expm1_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
-        for i in range(x.size):
-            out[i] = math.expm1(x[i])
+def _log_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
+    for i in range(x.size):
+        out[i] = math.log(x[i]) if x[i] > 0.0 else (-math.inf if x[i] == 0.0 else math.nan)
 
-    @numba.njit(cache=True)
-    def _log_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
-        for i in range(x.size):
-            out[i] = math.log(x[i]) if x[i] > 0.0 else (-math.inf if x[i] == 0.0 else math.nan)
 
-    @numba.njit(cache=True)
-    def _sin_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
-        for i in range(x.size):
-            out[i] = math.sin(x[i])
+def _sin_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
+    for i in range(x.size):
+        out[i] = math.sin(x[i])
 
-    @numba.njit(cache=True)
-    def _cos_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
-        for i in range(x.size):
-            out[i] = math.cos(x[i])
 
-    @numba.njit(cache=True)
-    def _atan2_k(y: Arr, x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
-        for i in range(x.size):
-            out[i] = math.atan2(y[i], x[i])
+def _cos_k(x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
+    for i in range(x.size):
+        out[i] = math.cos(x[i])
 
-    _LOOPS: dict[str, Any] = {"exp": _exp_k, "expm1": _expm1_k, "log": _log_k, "sin": _sin_k, "cos": _cos_k,
-                              "arctan2": _atan2_k}
-else:  # pragma: no cover
-    _LOOPS = {}
+
+def _atan2_k(y: Arr, x: Arr, out: Arr) -> None:  # pragma: no cover - compiled
+    for i in range(x.size):
+        out[i] = math.atan2(y[i], x[i])
+
+
+_PLAIN: dict[str, Callable[..., None]] = {"exp": _exp_k, "expm1": _expm1_k, "log": _log_k, "sin": _sin_k,
+                                          "cos": _cos_k, "arctan2": _atan2_k}
+
+#: name -> numba dispatcher of its loop ({} without numba); None until first needed (loops())
+_LOOPS: dict[str, Any] | None = None
+
+
+def loops() -> dict[str, Any]:
+    """The compiled loops by name, made at first call (numba imported then); {} where numba is not installed or
+    MWOV_HIL_NO_NUMBA is set (as control/batch/jit.py). Each compiles or loads from numba's cache at its first call."""
+    global _LOOPS
+    if _LOOPS is None:
+        try:
+            if os.environ.get("MWOV_HIL_NO_NUMBA"):
+                raise ImportError("disabled by MWOV_HIL_NO_NUMBA")
+            import numba
+        except ImportError:  # pragma: no cover - depends on the environment
+            _LOOPS = {}
+        else:
+            _LOOPS = {name: numba.njit(cache=True)(fn) for name, fn in _PLAIN.items()}
+    return _LOOPS
+
+
+#: > 0 inside defer_loops()
+_DEFER = 0
+
+
+@contextlib.contextmanager
+def defer_loops() -> Iterator[None]:
+    """Within the block, a function whose compiled loop is not loaded yet takes math's function element by element
+    (the same bits) instead of importing numba and loading the loop. For code that builds what it will not evaluate
+    at speed here: a sweep file's check and the compiled engines build the scalar controller stacks, whose RBF
+    layer readies libm's exp when built (control/rbf.py), only for their parameters; that load (numba's import and
+    the loop's, ~0.8 s of a command's start) is then paid by whatever evaluates them, at its first call.
+    Process-wide (not per thread): it only chooses which of two implementations with the same bits runs."""
+    global _DEFER
+    _DEFER += 1
+    try:
+        yield
+    finally:
+        _DEFER -= 1
 
 
 def _math_log(v: float) -> float:
@@ -111,10 +141,13 @@ def _apply(name: str, args: tuple[Any, ...], out: Arr | None) -> Arr:
     shape = arrs[0].shape
     direct = out is not None and out.shape == shape and out.dtype == np.float64 and out.flags.c_contiguous
     res = out.reshape(-1) if direct else np.empty(flat[0].size)  # type: ignore[union-attr]
-    loop = _LOOPS.get(name)
+    made = _LOOPS if _LOOPS is not None else ({} if _DEFER else loops())
+    loop = made.get(name)
+    if loop is not None and _DEFER and not loop.signatures:  # (not compiled or loaded yet: not in defer_loops)
+        loop = None
     if loop is not None:
         loop(*flat, res)
-    else:  # (no numba: math's own function, element by element)
+    else:  # (no numba, or deferred: math's own function, element by element)
         res[:] = [_MATH[name](*v) for v in zip(*(a.tolist() for a in flat))]
     if direct:
         return out  # type: ignore[return-value]

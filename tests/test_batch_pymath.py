@@ -38,7 +38,7 @@ def test_arctan2_and_log_equal_math():
 def test_libm_loops_equal_math_where_numpy_is_not_used(monkeypatch, compiled):
     """The loops libm.py takes where numpy's own function is not libm's (AVX-512): run here whatever numpy is,
     compiled (numba) and element by element (no numba); in place (`out` the argument) and into a new array."""
-    if compiled and not libm._LOOPS:
+    if compiled and not libm.loops():
         pytest.skip("numba is not installed: no compiled loop")
     monkeypatch.setattr(libm, "_NUMPY_IS_LIBM", dict.fromkeys(libm._NUMPY, False))
     if not compiled:
@@ -116,5 +116,42 @@ def test_the_rbf_layer_readies_libm_exp_when_it_is_built(monkeypatch):
     monkeypatch.setattr(libm, "_NUMPY_IS_LIBM", {})
     RBFLayer(np.zeros((9, 2)), 0.5, rows=4, bias=True)
     assert "exp" in libm._NUMPY_IS_LIBM
-    if not libm._NUMPY_IS_LIBM["exp"] and libm._LOOPS:
-        assert libm._LOOPS["exp"].signatures  # (compiled or loaded already)
+    if not libm._NUMPY_IS_LIBM["exp"] and libm.loops():
+        assert libm.loops()["exp"].signatures  # (compiled or loaded already)
+
+
+def test_deferred_loops_give_maths_bits_without_loading(monkeypatch):
+    """Inside defer_loops a function whose loop is not loaded takes math's per element (the same bits): numba is not
+    imported by libm and no loop is made there; a loop already loaded is used; after the block the loop loads."""
+    monkeypatch.setattr(libm, "_NUMPY_IS_LIBM", dict.fromkeys(libm._NUMPY, False))  # (the loops, whatever numpy is)
+    monkeypatch.setattr(libm, "_LOOPS", None)
+    x = X[:5000]
+    with libm.defer_loops():
+        assert np.array_equal(libm.exp(x), np.array([math.exp(v) for v in x]))
+        assert np.array_equal(libm.arctan2(x, x[::-1]), np.array([math.atan2(a, b) for a, b in zip(x, x[::-1])]))
+    assert libm._LOOPS is None and libm._DEFER == 0
+    assert np.array_equal(libm.sin(x), np.array([math.sin(v) for v in x]))  # (outside: the loop made and run)
+    if libm.loops():
+        assert libm.loops()["sin"].signatures and not libm.loops()["cos"].signatures
+        with libm.defer_loops():
+            with libm.defer_loops():  # (nested)
+                assert np.array_equal(libm.sin(x[::-1]), np.array([math.sin(v) for v in x[::-1]]))
+                assert np.array_equal(libm.cos(x), np.array([math.cos(v) for v in x]))
+            assert libm._DEFER == 1
+        assert not libm.loops()["cos"].signatures  # (math's per element inside: cos's loop never loaded there)
+
+
+def test_a_sweep_file_check_imports_no_numba():
+    """Reading a sweep file builds a controller stack per variant to check it; that must not import numba (its
+    import and a libm loop's load were most of a sweep command's start before the figure process forks)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    spec = Path(__file__).resolve().parent.parent / "docs" / "sweeps" / "case2-robustness.toml"
+    code = ("import sys; from mwov_hil.sweep import load_spec; s = load_spec(sys.argv[1]); "
+            "print(len(s.controllers), sorted(m for m in sys.modules if m.split('.')[0] in ('numba', 'llvmlite')))")
+    r = subprocess.run([sys.executable, "-c", code, str(spec)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    n, mods = r.stdout.strip().split(" ", 1)
+    assert int(n) >= 1 and mods == "[]", r.stdout

@@ -86,6 +86,7 @@ ALLOWED: dict[str, set[str]] = {
     # sweeps: specs of scenarios and controllers, run through the batched simulator, metrics to Parquet
     "mwov_hil.sweep": {
         "mwov_hil",
+        "mwov_hil.libm",
         "mwov_hil.scenarios",
         "mwov_hil.control",
         "mwov_hil.sim",

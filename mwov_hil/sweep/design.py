@@ -177,6 +177,7 @@ def _fmt(v: Any) -> str:
 
 def check_spec(spec: SweepSpec) -> None:
     """Build the first and the middle run of every variant and its controller stack (one-line errors)."""
+    from mwov_hil.libm import defer_loops
     from mwov_hil.scenarios.build import build_stack
 
     d = Design(spec)
@@ -185,7 +186,8 @@ def check_spec(spec: SweepSpec) -> None:
             r = d.run(v, p)
             sc = d.scenario(r)
             try:
-                build_stack(sc, r.controller)
+                with defer_loops():  # built to be checked, never run: no numba import and no loop load here
+                    build_stack(sc, r.controller)
             except ScenarioError as e:
                 raise SweepError(f"{r.label}: {e}") from None
     for dist in spec.dists + spec.grids:

@@ -15,6 +15,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+import mwov_hil.libm as libm
 from mwov_hil.control.batch import BATCH_CONTROLLERS, NoBatchedController
 from mwov_hil.control.batch.jit import HAVE_NUMBA, KernelUnavailable
 from mwov_hil.control.batch.stack import BatchStack
@@ -108,7 +109,8 @@ def simulate_batch(
         overrides = [None] * len(scenarios)
     if len(overrides) != len(scenarios):
         raise ValueError("one overrides mapping (or None) per scenario")
-    stacks = [build_stack(sc, controller, ov) for sc, ov in zip(scenarios, overrides)]
+    with libm.defer_loops():  # the stacks give parameters; an engine that evaluates libm's functions loads them
+        stacks = [build_stack(sc, controller, ov) for sc, ov in zip(scenarios, overrides)]
     out: list[dict[str, Any] | None] = [None] * len(scenarios)
     groups = group_members(scenarios, stacks)
     total = sum(max(scenarios[j].steps for j in g) for g in groups)
