@@ -25,6 +25,7 @@ vector forms next to the plant integration), delays 0..3. Anything else runs the
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import inspect
 import math
@@ -646,7 +647,15 @@ def run_mm(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shape
 
 
 _ENGINES: dict[tuple[int, int, int], Callable[..., None]] = {}
-_RUN_SRC = inspect.getsource(run_mm)
+
+
+@functools.cache
+def _run_src() -> str:
+    """run_mm's source, read at the first engine build, as engine_name reads the files it hashes (inspect's
+    tokenising costs ~20 ms, which every import of this module, by every sweep and `sim` command, need not pay)."""
+    return inspect.getsource(run_mm)
+
+
 _DIGEST_FILES = (Path(__file__), Path(_fastmath.__file__), Path(_fastmath.__file__).with_name("jit.py"),
                  Path(__file__).with_name("compiled.py"))
 
@@ -655,7 +664,7 @@ def engine_name(layer: tuple[int, int, int]) -> str:
     """The generated module's name: the sources involved, the layer's shape and numba's version, hashed (an
     edit compiles afresh)."""
     digest = hashlib.sha256()
-    digest.update(_RUN_SRC.encode())
+    digest.update(_run_src().encode())
     for f in _DIGEST_FILES:
         digest.update(hashlib.sha256(f.read_bytes()).digest())
     digest.update(JIT_DIGEST.encode())
@@ -683,7 +692,7 @@ def engine(layer: tuple[int, int, int] = (PW, G0, G1)) -> Callable[..., None] | 
         f"from {__name__.rsplit('.', 1)[0]} import member_major as _mm\n"
         "globals().update({k: v for k, v in vars(_mm).items() if not k.startswith('__')})\n"
         f"PW, G0, G1 = {layer[0]!r}, {layer[1]!r}, {layer[2]!r}\n\n\n"
-        f"{_RUN_SRC}\n\nrun = numba.njit(cache=True, error_model='numpy')(run_mm)\n"
+        f"{_run_src()}\n\nrun = numba.njit(cache=True, error_model='numpy')(run_mm)\n"
     )
     try:
         if not is_cached(name):

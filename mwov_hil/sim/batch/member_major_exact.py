@@ -15,6 +15,7 @@ wheel friction, delays 0..3. Anything else runs the one-member exact engine.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import inspect
 import math
@@ -427,7 +428,15 @@ def run_mmx(P: np.ndarray, S: np.ndarray, E: np.ndarray, times: np.ndarray, shap
 
 
 _ENGINES: dict[int, Callable[..., None]] = {}
-_RUN_SRC = inspect.getsource(run_mmx)
+
+
+@functools.cache
+def _run_src() -> str:
+    """run_mmx's source, read at the first engine build, as engine_name reads the files it hashes (inspect's
+    tokenising costs ~20 ms, which every import of this module, by every sweep and `sim` command, need not pay)."""
+    return inspect.getsource(run_mmx)
+
+
 _DIGEST_FILES = (Path(__file__), Path(_mm.__file__), Path(_mm.__file__).with_name("compiled.py"),
                  Path(_mm.__file__).parents[2] / "control" / "batch" / "jit.py")
 
@@ -435,7 +444,7 @@ _DIGEST_FILES = (Path(__file__), Path(_mm.__file__), Path(_mm.__file__).with_nam
 def engine_name(pw: int) -> str:
     """The generated module's name: the sources involved, the layer's width and numba's version, hashed."""
     digest = hashlib.sha256()
-    digest.update(_RUN_SRC.encode())
+    digest.update(_run_src().encode())
     for f in _DIGEST_FILES:
         digest.update(hashlib.sha256(f.read_bytes()).digest())
     digest.update(JIT_DIGEST.encode())
@@ -463,7 +472,7 @@ def engine(pw: int = PW) -> Callable[..., None] | None:
         "globals().update({k: v for k, v in vars(_mm).items() if not k.startswith('__')})\n"
         "globals().update({k: v for k, v in vars(_mmx).items() if not k.startswith('__')})\n"
         f"PW = {pw!r}\n\n\n"
-        f"{_RUN_SRC}\n\nrun = numba.njit(cache=True, error_model='numpy')(run_mmx)\n"
+        f"{_run_src()}\n\nrun = numba.njit(cache=True, error_model='numpy')(run_mmx)\n"
     )
     try:
         if not is_cached(name):
