@@ -137,6 +137,11 @@ def chunk_overhead(samples: int, duration: float, chunk: int, math_: str) -> dic
 
     with tempfile.TemporaryDirectory() as td:
         spec = load_spec(spec_file(Path(td), samples, duration, chunk))
+        # numba's first load in a process (its type registries, ~0.3 s of CPU) outside the timing, as in a worker,
+        # which the parent's preload readied before the fork (reading the spec no longer does it)
+        from mwov_hil import libm
+
+        libm.warm()
         fast = math_ in ("fast", "fast1")  # fast1: the one-member fast engine (a chunk member_major does not take)
         cls = BATCH_CONTROLLERS[CTL]
         kernel = cls.kernel
