@@ -102,3 +102,21 @@ def test_the_real_device_keeps_idle_cpus_out_of_their_halt_state():
     free = _halts() - before
     print(f"halts while held {held}, while not {free}")
     assert free > 50 and held < free / 10
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "mwov_hil", "run", "--no-log", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_a_real_time_run_says_whether_it_held_the_latency_and_lockstep_leaves_it(monkeypatch):
+    monkeypatch.delenv(sched.ALLOW_IDLE_ENV, raising=False)
+    p = _run("--duration", "0.3")
+    assert p.returncode == 0, p.stderr[-2000:]
+    said = [ln for ln in p.stderr.splitlines() if "CPU wake-up latency held" in ln or "CPU idle states left" in ln]
+    assert len(said) == 1, p.stderr
+    if os.access(sched.CPU_LATENCY_DEV, os.W_OK):
+        assert "held at 0 us" in said[0]
+    p = _run("--duration", "0.3", "--lockstep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "CPU wake-up latency" not in p.stderr and "CPU idle states" not in p.stderr  # no deadline, no hold

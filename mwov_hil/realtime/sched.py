@@ -81,6 +81,13 @@ def hold_cpu_wake_latency(path: str = CPU_LATENCY_DEV) -> tuple[bool, str]:
     return True, f"CPU wake-up latency held at 0 us ({path}): idle CPUs poll rather than halt"
 
 
+def hold_unless_allowed(path: str = CPU_LATENCY_DEV) -> tuple[bool, str]:
+    """`hold_cpu_wake_latency`, unless the environment says MWOV_HIL_ALLOW_CPU_IDLE=allow (then nothing is held)."""
+    if os.environ.get(ALLOW_IDLE_ENV, "").strip().lower() in ("allow", "1", "yes", "true"):
+        return False, f"CPU idle states left as they are ({ALLOW_IDLE_ENV} is set)"
+    return hold_cpu_wake_latency(path)
+
+
 def release_cpu_wake_latency() -> None:
     """Drop the request of `hold_cpu_wake_latency` (the kernel also drops it when this process exits)."""
     global _held_fd
@@ -112,11 +119,8 @@ def apply_realtime(fifo_priority: int | None = None, cpu: int | None = None,
                                "running with normal scheduling")
         except (OSError, AttributeError, OverflowError, ValueError) as e:
             st.messages.append(f"SCHED_FIFO unavailable ({e}); running with normal scheduling")
-        if os.environ.get(ALLOW_IDLE_ENV, "").strip().lower() in ("allow", "1", "yes", "true"):
-            st.messages.append(f"CPU idle states left as they are ({ALLOW_IDLE_ENV} is set)")
-        else:
-            st.idle_latency_held, msg = hold_cpu_wake_latency(latency_path)
-            st.messages.append(msg)
+        st.idle_latency_held, msg = hold_unless_allowed(latency_path)
+        st.messages.append(msg)
     return st
 
 

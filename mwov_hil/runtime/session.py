@@ -196,18 +196,27 @@ class Session:
                 for m in apply_realtime(self.cfg.rt_priority, self.cfg.cpu).messages:
                     if self.cfg.on_event:
                         self.cfg.on_event("info", m)
+            if self.cfg.rt_priority is None and not self.cfg.node.lockstep:
+                # A real-time run holds the CPUs' wake-up latency at 0 with or without --rt: on this VM a 1 kHz
+                # sleeper missed its deadline by > 2 ms 2-203 times in 8 s with the CPUs free to halt, 0-14 times
+                # with them held (bench/bench_bus.py, docs/performance.md); lockstep has no deadline to keep
+                from mwov_hil.realtime.sched import hold_unless_allowed
+
+                held, m = hold_unless_allowed()
+                if self.cfg.on_event:
+                    self.cfg.on_event("info", m)
             self.node.startup()
             res = self.node.run()
         finally:
             self.node.shutdown()
+            from mwov_hil.realtime.sched import release_cpu_wake_latency
+
+            release_cpu_wake_latency()  # (the loop is over: the CPUs may sleep again)
             if self.cfg.rt_priority is not None:
                 try:  # back to normal scheduling for the summary and the clean-up
                     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
                 except OSError:
                     pass
-                from mwov_hil.realtime.sched import release_cpu_wake_latency
-
-                release_cpu_wake_latency()  # (the loop is over: the CPUs may sleep again)
         res.counters = self.node.counters()  # after the shutdown, so they include its frames
         stats = getattr(self.bus, "stats", None)  # the loopback bus counts what it dropped for slow members
         if callable(stats):
