@@ -56,7 +56,7 @@ def test_without_the_device_the_run_goes_on_and_says_why(tmp_path, monkeypatch):
     assert not st.idle_latency_held
     line = st.messages[-1]
     assert line.startswith("CPU idle states left as they are") and "No such file" in line and "\n" not in line
-    if st.fifo_active:  # (the priority was taken: give it back for the rest of the session)
+    if st.fifo_active:  # (the priority was taken: give it back for the tests that follow)
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
