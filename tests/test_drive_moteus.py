@@ -274,21 +274,27 @@ def test_the_fixed_offset_reading_equals_moteus_s_parser():
     assert d._decode(1, other) == parse_registers(other).response
 
 
+
+def _drive_and_twin(a: can.BusABC, b: can.BusABC) -> tuple[MoteusDrive, MoteusDevices]:
+    """A moteus drive on bus `a` (real-time) and the moteus twin answering on bus `b` of the same virtual channel."""
+    from mwov_hil.drives import FrameIO
+
+    cfg = build_config("moteus")
+    d = MoteusDrive(FrameIO(a, accept_extended=True, fd=True, brs=True), cfg, 0.001)
+    twin = MoteusDevices(cfg, 0.001, DeviceLimits(30.0, 1.0),
+                         lambda cid, data: b.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False,
+                                                              is_fd=True, bitrate_switch=True)))
+    return d, twin
+
 def test_a_reply_read_after_a_host_stall_is_the_sample_of_its_command_s_cycle():
     """A moteus measures when asked. The host sends its commands in cycle 30, stalls, and reads the
     replies in cycle 60 (the pacer skipped the deadlines between): those samples describe cycle 30,
     and the next reply's 30 periods of motion are not a glitch. (Counted as the reading cycle's, the
     reply of cycle 61 moved 0.6 rad "in one period" and was rejected: the real-time fault stops.)"""
-    from mwov_hil.drives import FrameIO
-
     ch = f"m-{uuid.uuid4().hex}"
     a, b = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
     try:
-        cfg = build_config("moteus")
-        d = MoteusDrive(FrameIO(a, accept_extended=True, fd=True, brs=True), cfg, 0.001)
-        twin = MoteusDevices(cfg, 0.001, DeviceLimits(30.0, 1.0),
-                             lambda cid, data: b.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False,
-                                                                  is_fd=True, bitrate_switch=True)))
+        d, twin = _drive_and_twin(a, b)
         speed = 20.0  # rad/s at the wheel: 0.02 rad a period, 0.6 rad over the stall
 
         def answer(k: int) -> None:  # the twin measures at cycle k, when the four commands reach it
@@ -320,18 +326,13 @@ def test_a_reply_after_a_whole_host_freeze_is_judged_over_the_time_since_its_com
     holds the freeze's motion; its window (from the oldest unanswered command's send time to its reading)
     spans the freeze, so it is not a glitch (this drive needs no freeze credit: drives/base.py
     `credit_freeze`). The wall clock is the test's (the drive's and the virtual bus's time.time)."""
-    from mwov_hil.drives import FrameIO
 
     now = [1.7e9]
     monkeypatch.setattr(time, "time", lambda: now[0])
     ch = f"m-{uuid.uuid4().hex}"
     a, b = can.Bus(interface="virtual", channel=ch), can.Bus(interface="virtual", channel=ch)
     try:
-        cfg = build_config("moteus")
-        d = MoteusDrive(FrameIO(a, accept_extended=True, fd=True, brs=True), cfg, 0.001)
-        twin = MoteusDevices(cfg, 0.001, DeviceLimits(30.0, 1.0),
-                             lambda cid, data: b.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False,
-                                                                  is_fd=True, bitrate_switch=True)))
+        d, twin = _drive_and_twin(a, b)
         speed, t0 = 20.0, now[0]  # rad/s at the wheel: 0.5 rad over the freeze, more than 70 rad/s x 1 ms
 
         def answer(k: int) -> None:  # the twin measures when the four commands reach it, on the test's clock

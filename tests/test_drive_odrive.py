@@ -396,6 +396,17 @@ def test_a_confirmed_estimate_is_judged_against_the_last_good_one_not_taken_blin
     assert d.plausible[0].resyncs == 0
 
 
+
+def _closed_loop_at(w, t0: float = 1000.0, v: float = 20.0):
+    """The real-time drive on wire `w` with its clock at 50 s, every axis's heartbeat (closed loop) stamped t0 and
+    taken in cycle 0; returns (the drive, t0, the test wheel's speed v in rad/s)."""
+    d = w.drive
+    d.clock = lambda: 50.0
+    for n in range(4):
+        w.heartbeat(n, state=8, timestamp=t0)
+    d.poll(0.05, 0)
+    return d, t0, v
+
 def test_after_a_host_stall_the_bus_stamps_say_how_long_it_was(wire):
     """An ODrive as shipped sends estimates every 10 ms. A host that stalls takes the stall's frames in
     one poll, in one control cycle, so the cycle clock says they came 1 ms apart; their bus stamps
@@ -404,12 +415,7 @@ def test_after_a_host_stall_the_bus_stamps_say_how_long_it_was(wire):
     wheel held, and the rest taken blind at the heartbeat), and a 3 rad jump in 10 ms (the fastest
     wheel: 0.7 rad) is still not."""
     w = wire(cfg(encoder_rate_ms=10), lockstep=False, stamps=True)
-    d = w.drive
-    d.clock = lambda: 50.0
-    t0, v = 1000.0, 20.0
-    for n in range(4):
-        w.heartbeat(n, state=8, timestamp=t0)
-    d.poll(0.05, 0)
+    d, t0, v = _closed_loop_at(w)
     for k in range(10, 51, 10):
         _moving(w, 0, [k], v, t0)
         d.poll(0.05, k)
@@ -435,12 +441,7 @@ def test_after_a_whole_host_freeze_the_bus_stamps_say_how_long_it_was(wire, stam
     no such time). Stamps that do not show the freeze (taken as the test sends them, microseconds apart) leave
     the cycle count, and the same estimate is rejected."""
     w = wire(cfg(encoder_rate_ms=1), lockstep=False, stamps=stamps)
-    d = w.drive
-    d.clock = lambda: 50.0
-    t0, v = 1000.0, 20.0
-    for n in range(4):
-        w.heartbeat(n, state=8, timestamp=t0)
-    d.poll(0.05, 0)
+    d, t0, v = _closed_loop_at(w)
     for k in range(1, 21):
         _moving(w, 0, [k], v, t0)
         d.poll(0.05, k)
