@@ -55,6 +55,10 @@ ALLOW_IDLE_ENV = "MWOV_HIL_ALLOW_CPU_IDLE"
 _held_fd: int | None = None  # the open request: the kernel drops it when this process exits
 
 
+def _held_line(path: str) -> str:
+    return f"CPU wake-up latency held at 0 us ({path}): idle CPUs poll rather than halt"
+
+
 def hold_cpu_wake_latency(path: str = CPU_LATENCY_DEV) -> tuple[bool, str]:
     """Ask the kernel to keep every CPU out of idle states slower than 0 us to leave, until this process exits:
     idle CPUs poll instead of halting. Returns (held, the one-line message for the run's log).
@@ -66,7 +70,7 @@ def hold_cpu_wake_latency(path: str = CPU_LATENCY_DEV) -> tuple[bool, str]:
     run lasts. Root (or a udev rule giving the device to the user) may write it; others get the message only."""
     global _held_fd
     if _held_fd is not None:
-        return True, f"CPU wake-up latency held at 0 us ({path}): idle CPUs poll rather than halt"
+        return True, _held_line(path)
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CLOEXEC)
     except OSError as e:
@@ -78,7 +82,7 @@ def hold_cpu_wake_latency(path: str = CPU_LATENCY_DEV) -> tuple[bool, str]:
         os.close(fd)
         return False, f"CPU idle states left as they are ({path}: {e.strerror})"
     _held_fd = fd
-    return True, f"CPU wake-up latency held at 0 us ({path}): idle CPUs poll rather than halt"
+    return True, _held_line(path)
 
 
 def hold_unless_allowed(path: str = CPU_LATENCY_DEV) -> tuple[bool, str]:

@@ -197,14 +197,15 @@ class Session:
                     if self.cfg.on_event:
                         self.cfg.on_event("info", m)
             if self.cfg.rt_priority is None and not self.cfg.node.lockstep:
-                # A real-time run holds the CPUs' wake-up latency at 0 with or without --rt: on this VM a 1 kHz
-                # sleeper missed its deadline by > 2 ms 2-203 times in 8 s with the CPUs free to halt, 0-14 times
-                # with them held (bench/bench_bus.py, docs/performance.md); lockstep has no deadline to keep
+                # A real-time run holds the CPUs' wake-up latency at 0 with or without --rt: a wake-up on a halted
+                # vCPU waits for the host, and in one sitting a 1 kHz sleeper missed its deadline by > 2 ms 2-203
+                # times in 8 s with the CPUs free to halt, 0-14 times held (docs/performance.md, "Idle CPUs"; another
+                # sitting saw 0-3 either way); lockstep has no deadline to keep
                 from mwov_hil.realtime.sched import hold_unless_allowed
 
-                held, m = hold_unless_allowed()
+                line = hold_unless_allowed()[1]
                 if self.cfg.on_event:
-                    self.cfg.on_event("info", m)
+                    self.cfg.on_event("info", line)
             self.node.startup()
             res = self.node.run()
         finally:
